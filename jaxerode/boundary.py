@@ -1,0 +1,241 @@
+"""Domain-boundary conditions: walls (moving or still, no-slip or slip), inflows, open outflows, periods.
+
+Every side of the box has one :class:`Side`. The conditions enter the numerics in two places only:
+
+* the boundary faces of the MAC velocity (``fix_normal_velocity``): a wall or an inflow prescribes the
+  normal velocity there; an open side leaves it to the pressure projection;
+* one ghost layer around each field (``pad_*``), which every stencil and every interpolation reads,
+  so advection, diffusion, viscosity and the pressure solve all see the same conditions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from .grid import Grid, take
+
+KINDS = ("wall", "open", "inflow", "periodic")
+PROFILES = ("uniform", "parabolic")
+
+
+@dataclasses.dataclass(frozen=True)
+class Side:
+    """The condition on one side of the domain box.
+
+    Attributes:
+        kind: ``"wall"`` (closed; the pressure sees a Neumann condition), ``"open"`` (an outflow at
+            pressure 0: zero-gradient velocity and scalars), ``"inflow"`` (a prescribed normal velocity
+            into the domain) or ``"periodic"`` (both sides of the axis).
+        velocity: a wall's own velocity (length/time), tangential to the wall: a moving lid.
+        slip: a wall with free slip instead of no slip.
+        speed: an inflow's speed into the domain (length/time); the peak speed for ``"parabolic"``.
+        profile: ``"uniform"`` or ``"parabolic"`` (zero at the edges of the side, a channel inlet).
+        values: scalar values carried in by an inflow, as ``((name, value), ...)``; others enter at 0.
+    """
+
+    kind: str = "wall"
+    velocity: tuple[float, ...] | None = None
+    slip: bool = False
+    speed: float = 0.0
+    profile: str = "uniform"
+    values: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"Side.kind must be one of {KINDS}, got {self.kind!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"Side.profile must be one of {PROFILES}, got {self.profile!r}")
+        if self.velocity is not None:
+            object.__setattr__(self, "velocity", tuple(float(v) for v in self.velocity))
+        object.__setattr__(self, "values", tuple((str(k), float(v)) for k, v in self.values))
+
+    def value(self, name: str) -> float:
+        return dict(self.values).get(name, 0.0)
+
+
+Boundaries = tuple[tuple[Side, Side], ...]
+
+
+def closed_box(ndim: int) -> Boundaries:
+    """Still no-slip walls on every side."""
+    return tuple((Side(), Side()) for _ in range(ndim))
+
+
+def periodic_box(ndim: int) -> Boundaries:
+    """Periodic along every axis."""
+    return tuple((Side("periodic"), Side("periodic")) for _ in range(ndim))
+
+
+def check_boundaries(grid: Grid, bcs: Boundaries) -> None:
+    """Raise ``ValueError`` naming the side when the conditions do not fit the grid."""
+    names = "xyz"
+    if len(bcs) != grid.ndim:
+        raise ValueError(f"boundaries: expected {grid.ndim} axes of (lower, upper) sides, got {len(bcs)}")
+    for a, pair in enumerate(bcs):
+        if len(pair) != 2:
+            raise ValueError(f"boundaries: axis {names[a]} needs (lower, upper) sides, got {pair!r}")
+        periodic = [s.kind == "periodic" for s in pair]
+        if any(periodic) and not all(periodic):
+            raise ValueError(f"boundaries.{names[a]}: a periodic side needs a periodic partner")
+        if all(periodic) != grid.periodic[a]:
+            raise ValueError(
+                f"boundaries.{names[a]}: periodic sides and Grid.periodic[{a}]={grid.periodic[a]} disagree"
+            )
+        for side, where in zip(pair, ("lower", "upper")):
+            if side.velocity is not None:
+                if len(side.velocity) != grid.ndim:
+                    raise ValueError(
+                        f"boundaries.{names[a]}.{where}.velocity must have {grid.ndim} entries, "
+                        f"got {side.velocity!r}"
+                    )
+                if side.velocity[a] != 0.0:
+                    raise ValueError(
+                        f"boundaries.{names[a]}.{where}.velocity must be tangential to the wall: its "
+                        f"{names[a]} component is {side.velocity[a]!r}, expected 0"
+                    )
+
+
+def is_closed(bcs: Boundaries) -> bool:
+    """True when no side fixes the pressure (no open side): the Poisson problem is singular."""
+    return not any(s.kind == "open" for pair in bcs for s in pair)
+
+
+def wall_velocity(side: Side, ndim: int) -> tuple[float, ...]:
+    return side.velocity if side.velocity is not None else (0.0,) * ndim
+
+
+def inflow_profile(grid: Grid, axis: int, side: Side, dtype) -> jnp.ndarray:
+    """Normal velocity (length/time, positive into the domain) on the boundary faces of ``axis``."""
+    shape = tuple(1 if b == axis else n for b, n in enumerate(grid.shape))
+    prof = jnp.full(shape, side.speed, dtype=dtype)
+    if side.profile == "parabolic":
+        for b in range(grid.ndim):
+            if b == axis:
+                continue
+            s = (jnp.arange(grid.shape[b], dtype=dtype) + 0.5) / grid.shape[b]
+            bshape = [1] * grid.ndim
+            bshape[b] = grid.shape[b]
+            prof = prof * (4.0 * s * (1.0 - s)).reshape(bshape)
+    return prof
+
+
+def fix_normal_velocity(u: tuple[jnp.ndarray, ...], grid: Grid, bcs: Boundaries):
+    """Set the boundary faces of a MAC velocity: walls and inflows prescribe them; open sides copy
+    the nearest interior face (zero gradient) before the projection decides them."""
+    out = []
+    for a, ua in enumerate(u):
+        if grid.periodic[a]:
+            out.append(ua)
+            continue
+        n = ua.shape[a]
+        slabs = []
+        for where, (start, inner) in zip((0, 1), ((0, 1), (n - 1, n - 2))):
+            side = bcs[a][where]
+            if side.kind == "wall":
+                slab = jnp.zeros_like(take(ua, a, start, start + 1))
+            elif side.kind == "inflow":
+                sign = 1.0 if where == 0 else -1.0
+                slab = sign * inflow_profile(grid, a, side, ua.dtype)
+            else:  # open
+                slab = take(ua, a, inner, inner + 1)
+            slabs.append(slab)
+        out.append(jnp.concatenate([slabs[0], take(ua, a, 1, n - 1), slabs[1]], axis=a))
+    return tuple(out)
+
+
+def _pad_axis(x: jnp.ndarray, axis: int, lo: jnp.ndarray, hi: jnp.ndarray) -> jnp.ndarray:
+    return jnp.concatenate([lo, x, hi], axis=axis)
+
+
+def _wrap(x, axis):
+    n = x.shape[axis]
+    return take(x, axis, n - 1, n), take(x, axis, 0, 1)
+
+
+def pad_cells(x: jnp.ndarray, grid: Grid, bcs: Boundaries, name: str = "") -> jnp.ndarray:
+    """Add a ghost layer to a cell-centred scalar field named ``name``.
+
+    Walls and open sides: zero normal gradient (no flux through a wall). Inflows: the inflow value
+    of the field at the boundary face (Dirichlet, second order). Periodic sides: wrap.
+    """
+    for a in range(grid.ndim):
+        n = x.shape[a]
+        if grid.periodic[a]:
+            lo, hi = _wrap(x, a)
+        else:
+            ghosts = []
+            for where, inner in ((0, 0), (1, n - 1)):
+                side = bcs[a][where]
+                edge = take(x, a, inner, inner + 1)
+                if side.kind == "inflow":
+                    ghosts.append(2.0 * side.value(name) - edge)
+                else:
+                    ghosts.append(edge)
+            lo, hi = ghosts
+        x = _pad_axis(x, a, lo, hi)
+    return x
+
+
+def pad_pressure(p: jnp.ndarray, grid: Grid, bcs: Boundaries) -> jnp.ndarray:
+    """Ghost layer for the pressure: 0 beyond an open side (Dirichlet), a copy elsewhere (the
+    boundary face weight is 0 there, so its value never matters), wrap on periodic axes."""
+    for a in range(grid.ndim):
+        n = p.shape[a]
+        if grid.periodic[a]:
+            lo, hi = _wrap(p, a)
+        else:
+            ghosts = []
+            for where, inner in ((0, 0), (1, n - 1)):
+                edge = take(p, a, inner, inner + 1)
+                ghosts.append(jnp.zeros_like(edge) if bcs[a][where].kind == "open" else edge)
+            lo, hi = ghosts
+        p = _pad_axis(p, a, lo, hi)
+    return p
+
+
+def pad_face(ua: jnp.ndarray, axis: int, grid: Grid, bcs: Boundaries, homogeneous: bool = False):
+    """Add a ghost layer to the MAC component ``ua`` (the ``axis`` component on its faces).
+
+    Along its own axis the boundary face is already a value, and the ghost beyond it repeats it.
+    Along a tangential axis: a no-slip wall mirrors about the wall velocity
+    (``ghost = 2 u_wall - u``, the wall half a cell away), a slip wall or an open side copies, an
+    inflow has zero tangential velocity. ``homogeneous=True`` drops the wall velocity (the linear
+    part, for implicit solves).
+    """
+    for b in range(grid.ndim):
+        n = ua.shape[b]
+        if grid.periodic[b]:
+            lo, hi = _wrap(ua, b)
+        elif b == axis:
+            lo, hi = take(ua, b, 0, 1), take(ua, b, n - 1, n)
+        else:
+            ghosts = []
+            for where, inner in ((0, 0), (1, n - 1)):
+                side = bcs[b][where]
+                edge = take(ua, b, inner, inner + 1)
+                if side.kind == "wall" and not side.slip:
+                    uw = 0.0 if homogeneous else wall_velocity(side, grid.ndim)[axis]
+                    ghosts.append(2.0 * uw - edge)
+                elif side.kind == "inflow":
+                    ghosts.append(-edge)
+                else:
+                    ghosts.append(edge)
+            lo, hi = ghosts
+        ua = _pad_axis(ua, b, lo, hi)
+    return ua
+
+
+def boundary_face_mask(grid: Grid, bcs: Boundaries, axis: int, dtype) -> jnp.ndarray:
+    """1 on faces normal to ``axis`` whose velocity the projection may change, 0 on wall and inflow
+    boundary faces (their normal velocity is prescribed)."""
+    shape = grid.face_shape(axis)
+    m = jnp.ones(shape, dtype=dtype)
+    if grid.periodic[axis]:
+        return m
+    n = shape[axis]
+    for where, idx in ((0, 0), (1, n - 1)):
+        if bcs[axis][where].kind != "open":
+            m = m.at[(slice(None),) * axis + (idx,)].set(0.0)
+    return m

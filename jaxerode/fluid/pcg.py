@@ -1,0 +1,114 @@
+"""Preconditioned conjugate gradients as a lineax solver.
+
+``lineax.CG`` stops on an elementwise test (``|r_i| <= atol + rtol |b_i|``, and the same on the
+update of ``y``), which never passes where the right-hand side is zero over part of the domain, as
+the divergence of a flow is. This solver stops on the relative residual ``||b - A y||_2 <=
+rtol ||b||_2`` that the fluid literature reports, and returns that residual in its stats. Being an
+``AbstractLinearSolver``, it gets lineax's implicit differentiation: ``jax.jvp`` and ``jax.grad``
+of a solve are further solves, never a derivative of the iterations.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+from jax import lax
+
+
+def _dot(a, b):
+    return jnp.vdot(a, b).real
+
+
+class PCG(lx.AbstractLinearSolver):
+    """PCG on a symmetric positive (semi)definite operator whose vectors are single arrays.
+
+    Options: ``preconditioner`` (a symmetric positive definite ``lineax`` operator), ``y0`` (a warm
+    start). Stats: ``num_steps`` and ``residual`` (the true relative residual of the result).
+    """
+
+    rtol: float
+    max_steps: int
+
+    def init(self, operator, options):
+        if not lx.is_positive_semidefinite(operator):
+            raise ValueError("PCG needs an operator tagged lineax.positive_semidefinite_tag")
+        return operator
+
+    def compute(self, state, vector, options: dict[str, Any]):
+        operator = state
+        b = vector
+        precond = options.get("preconditioner")
+        apply_m = (lambda r: r) if precond is None else precond.mv
+        y0 = options.get("y0", jnp.zeros_like(b))
+        bnorm = jnp.sqrt(_dot(b, b))
+        tol = self.rtol * bnorm
+
+        r0 = b - operator.mv(y0)
+        z0 = apply_m(r0)
+        gamma0 = _dot(r0, z0)
+
+        def cond(carry):
+            _, r, _, gamma, k = carry
+            return (jnp.sqrt(_dot(r, r)) > tol) & (k < self.max_steps) & (gamma > 0)
+
+        def body(carry):
+            y, r, p, gamma, k = carry
+            ap = operator.mv(p)
+            alpha = gamma / _dot(p, ap)
+            y = y + alpha * p
+            # Recompute the true residual now and then: the recurrence drifts in float32.
+            r = lax.cond(
+                (k + 1) % 25 == 0, lambda: b - operator.mv(y), lambda: r - alpha * ap
+            )
+            z = apply_m(r)
+            gamma_new = _dot(r, z)
+            p = z + (gamma_new / gamma) * p
+            return y, r, p, gamma_new, k + 1
+
+        y, _, _, _, k = lax.while_loop(cond, body, (y0, r0, z0, gamma0, jnp.asarray(0)))
+        y = jnp.where(bnorm > 0, y, jnp.zeros_like(y))
+        res = b - operator.mv(y)
+        rel = jnp.sqrt(_dot(res, res)) / jnp.where(bnorm > 0, bnorm, 1.0)
+        result = lx.RESULTS.where(
+            (k >= self.max_steps) & (rel > self.rtol), lx.RESULTS.max_steps_reached, lx.RESULTS.successful
+        )
+        return y, result, {"num_steps": k, "residual": rel}
+
+    def transpose(self, state, options):
+        out = {}
+        if "preconditioner" in options:
+            out["preconditioner"] = options["preconditioner"].transpose()
+        return state.transpose(), out
+
+    def conj(self, state, options):
+        out = {}
+        if "preconditioner" in options:
+            out["preconditioner"] = lx.conj(options["preconditioner"])
+        return lx.conj(state), out
+
+    def assume_full_rank(self):
+        return True
+
+
+def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None):
+    """Solve ``A y = b`` for a symmetric positive definite, matrix-free ``apply``.
+
+    Returns ``(y, stats)``. The preconditioner and warm start shape the iteration only, not the
+    answer, so they are held out of differentiation (lineax requires that of its options).
+    """
+    struct = jax.ShapeDtypeStruct(b.shape, b.dtype)
+    tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+    op = lx.FunctionLinearOperator(apply, struct, tags)
+    options = {}
+    if preconditioner is not None:
+        options["preconditioner"] = lx.FunctionLinearOperator(preconditioner, struct, tags)
+    if y0 is not None:
+        options["y0"] = y0
+    dyn, static = eqx.partition(options, eqx.is_array)
+    options = eqx.combine(lax.stop_gradient(dyn), static)
+    sol = lx.linear_solve(op, b, PCG(rtol=rtol, max_steps=max_steps), options=options, throw=False)
+    return sol.value, sol.stats

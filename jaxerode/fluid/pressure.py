@@ -1,0 +1,174 @@
+"""Pressure projection on the MAC grid with walls, inflows, open sides and solid obstacles.
+
+The discretisation is the variational one of Batty, Bertails and Bridson (2007) (the paper's
+[BBB07]): each face has a fluid fraction ``f`` in [0, 1] taken from the obstacles' signed distance,
+the flux through a face is ``f u + (1 - f) u_solid``, and the pressure equation is
+
+    -div(f grad q) = -div(f u* + (1 - f) u_solid),        u = u* - grad q   on faces with f > 0,
+
+with ``q = p dt / rho``. The operator is symmetric positive semidefinite; cells with no open face
+become identity rows. A domain with no open side has a constant null space, removed by a rank-one
+term (the operator plus ``c m m^T / |m|`` on the fluid cells ``m``) and a zero-mean right-hand side,
+so the matrix is definite and its implicit derivative well defined.
+
+A per-cell ``dirichlet`` mask (cells held at q = 0) is accepted for the free-surface liquid: such
+cells become identity rows with a zero right-hand side and their neighbours see q = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from ..boundary import Boundaries, boundary_face_mask, is_closed, pad_cells, pad_pressure
+from ..grid import Grid, cell_gradient, cells_to_faces, divergence
+from . import multigrid
+from .pcg import solve_spd
+
+
+@dataclasses.dataclass(frozen=True)
+class PressureConfig:
+    """Static settings of the pressure solve.
+
+    Attributes:
+        rtol: relative residual ``||b - A q|| / ||b||`` at which PCG stops.
+        max_iterations: iteration cap of PCG.
+        preconditioner: ``"multigrid"`` (a geometric V-cycle), ``"jacobi"`` or ``"none"``.
+        smoothing: Jacobi sweeps before and after each coarse correction.
+    """
+
+    rtol: float = 1e-5
+    max_iterations: int = 500
+    preconditioner: str = "multigrid"
+    smoothing: int = 2
+
+    def __post_init__(self):
+        if not 0 < self.rtol < 1:
+            raise ValueError(f"PressureConfig.rtol must be in (0, 1), got {self.rtol!r}")
+        if self.max_iterations < 1:
+            raise ValueError(f"PressureConfig.max_iterations must be >= 1, got {self.max_iterations!r}")
+        if self.preconditioner not in ("multigrid", "jacobi", "none"):
+            raise ValueError(
+                "PressureConfig.preconditioner must be 'multigrid', 'jacobi' or 'none', "
+                f"got {self.preconditioner!r}"
+            )
+
+
+def fluid_fractions(grid: Grid, bcs: Boundaries, solid_phi: jnp.ndarray | None, dtype):
+    """Fluid fraction of each MAC face, from the obstacles' signed distance at cell centres.
+
+    ``solid_phi`` is negative inside solids (length units). The fraction is a linear ramp over one
+    cell across the surface, ``clip(1/2 + phi_face / dx, 0, 1)``: exact for a plane at any offset
+    when it crosses the face normal, smooth in ``phi``, so derivatives flow through obstacle shape.
+    Returns one array per axis in the face layout (``None`` obstacles: all ones).
+    """
+    if solid_phi is None:
+        return tuple(jnp.ones(grid.face_shape(a), dtype) for a in range(grid.ndim))
+    phip = pad_cells(solid_phi, grid, bcs)
+    out = []
+    for a in range(grid.ndim):
+        phi_f = cells_to_faces(phip, a, grid.periodic[a])
+        out.append(jnp.clip(0.5 + phi_f / grid.spacing[a], 0.0, 1.0))
+    return tuple(out)
+
+
+def face_weights(grid: Grid, bcs: Boundaries, fractions):
+    """Weights of the pressure operator: fluid fraction, and 0 on wall and inflow boundary faces."""
+    return tuple(f * boundary_face_mask(grid, bcs, a, f.dtype) for a, f in enumerate(fractions))
+
+
+def poisson(grid: Grid, bcs: Boundaries, weights, dirichlet=None):
+    """The operator ``q -> -div(w grad q)`` and its diagonal, with identity rows where the diagonal
+    vanishes (cells inside solids) or where ``dirichlet`` holds q at 0."""
+    diag = 0
+    for a, w in enumerate(weights):
+        h2 = grid.spacing[a] ** 2
+        if grid.periodic[a]:
+            diag = diag + (w + jnp.roll(w, -1, axis=a)) / h2
+        else:
+            n = w.shape[a]
+            idx_lo = (slice(None),) * a + (slice(0, n - 1),)
+            idx_hi = (slice(None),) * a + (slice(1, n),)
+            diag = diag + (w[idx_lo] + w[idx_hi]) / h2
+    fixed = diag <= 0
+    if dirichlet is not None:
+        # Faces into a Dirichlet cell keep their weight: the neighbour sees q = 0 beyond them.
+        fixed = fixed | dirichlet
+    keep = jnp.where(fixed, 0.0, 1.0).astype(diag.dtype)
+    diag = jnp.where(fixed, 1.0, diag)
+
+    def apply(q):
+        qp = pad_pressure(q * keep, grid, bcs)
+        flux = tuple(
+            w * cell_gradient(qp, a, grid.spacing[a], grid.periodic[a]) for a, w in enumerate(weights)
+        )
+        return -divergence(flux, grid.spacing, grid.periodic) * keep + (1.0 - keep) * q
+
+    return apply, diag, keep
+
+
+def project(
+    u_star,
+    grid: Grid,
+    bcs: Boundaries,
+    fractions,
+    u_solid,
+    q0,
+    config: PressureConfig,
+    dirichlet=None,
+):
+    """Make ``u_star`` divergence free (equation of continuity) with the given obstacles.
+
+    Args:
+        u_star: MAC velocity (length/time) whose boundary faces already hold the prescribed values.
+        fractions: per-face fluid fractions (``fluid_fractions``).
+        u_solid: MAC velocity of the solids (length/time), used where a face is (partly) solid.
+        q0: warm start for ``q = p dt / rho`` (length^2/time).
+        config: tolerance, iteration cap and preconditioner.
+
+    Returns:
+        ``(u, q, stats)`` with ``stats = {"num_steps", "residual"}``; ``u`` equals ``u_solid`` on
+        fully solid faces.
+    """
+    weights = face_weights(grid, bcs, fractions)
+    flux = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, u_star, u_solid))
+    rhs = -divergence(flux, grid.spacing, grid.periodic)
+    apply, diag, fluid = poisson(grid, bcs, weights, dirichlet)
+    rhs = rhs * fluid
+    closed = is_closed(bcs) and dirichlet is None
+    if closed:
+        # Remove the constant null space: zero-mean right-hand side and a rank-one term.
+        nfluid = jnp.maximum(jnp.sum(fluid), 1.0)
+        rhs = rhs - fluid * (jnp.sum(rhs) / nfluid)
+        scale = jnp.sum(diag * fluid) / nfluid
+
+        def operator(q):
+            return apply(q) + fluid * (scale * jnp.sum(q * fluid) / nfluid)
+
+    else:
+        operator = apply
+
+    if config.preconditioner == "multigrid":
+        precond = multigrid.vcycle_preconditioner(grid, bcs, weights, fluid, config.smoothing)
+    elif config.preconditioner == "jacobi":
+        precond = lambda r: r / diag  # noqa: E731
+    else:
+        precond = None
+    q, stats = solve_spd(
+        operator, rhs, rtol=config.rtol, max_steps=config.max_iterations, preconditioner=precond, y0=q0
+    )
+    qp = pad_pressure(q * fluid, grid, bcs)
+    u = []
+    for a, (ua, f, us) in enumerate(zip(u_star, fractions, u_solid)):
+        g = cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
+        m = boundary_face_mask(grid, bcs, a, ua.dtype)
+        ua = ua - m * g
+        u.append(jnp.where(f > 0, ua, us))
+    return tuple(u), q, stats
+
+
+def flux_divergence(u, grid: Grid, fractions, u_solid):
+    """Divergence of the face fluxes ``f u + (1 - f) u_solid`` (1/time): what projection zeroes."""
+    flux = tuple(f * ua + (1.0 - f) * us for f, ua, us in zip(fractions, u, u_solid))
+    return divergence(flux, grid.spacing, grid.periodic)

@@ -1,0 +1,296 @@
+"""Regular grids in 2D and 3D: cell-centred and MAC-staggered layouts, sampling, stencils.
+
+Conventions (written once, used everywhere):
+
+* Axis ``a`` of an array is world axis ``a`` (x, y, z); arrays are indexed ``[i, j(, k)]``.
+* Cell ``i`` along axis ``a`` has its centre at ``origin[a] + (i + 1/2) * spacing[a]``.
+* A MAC face field for axis ``a`` stores the ``a`` component of a vector on the faces normal to
+  ``a``: face ``i`` lies at ``origin[a] + i * spacing[a]``. Along a closed (non-periodic) axis there
+  are ``n + 1`` faces, the first and last on the domain boundary; along a periodic axis there are
+  ``n`` (face ``i`` is the left face of cell ``i``, face ``n`` is face ``0``).
+* Stencils work on *padded* arrays: one ghost layer on every side, filled by the boundary
+  conditions (``jaxerode.boundary``), so the same code serves walls, inflows, outflows and periods.
+* Units: lengths in metres (or any consistent length unit), like ``spacing`` and ``origin``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """A regular axis-aligned grid of ``shape`` cells.
+
+    Attributes:
+        shape: cells per axis, 2 or 3 entries.
+        spacing: cell size per axis (length units), all positive.
+        origin: world position of the lower corner of cell ``(0, ..., 0)`` (length units).
+        periodic: whether each axis wraps around.
+    """
+
+    shape: tuple[int, ...]
+    spacing: tuple[float, ...]
+    origin: tuple[float, ...] | None = None
+    periodic: tuple[bool, ...] | None = None
+
+    def __post_init__(self):
+        shape = tuple(int(n) for n in self.shape)
+        ndim = len(shape)
+        if ndim not in (2, 3):
+            raise ValueError(f"Grid.shape must have 2 or 3 entries, got {self.shape!r}")
+        if any(n < 2 for n in shape):
+            raise ValueError(f"Grid.shape entries must be at least 2, got {self.shape!r}")
+        spacing = self.spacing
+        if np.ndim(spacing) == 0:
+            spacing = (spacing,) * ndim
+        spacing = tuple(float(h) for h in spacing)
+        if len(spacing) != ndim or any(not (h > 0 and math.isfinite(h)) for h in spacing):
+            raise ValueError(f"Grid.spacing must be {ndim} positive numbers, got {self.spacing!r}")
+        origin = (0.0,) * ndim if self.origin is None else tuple(float(o) for o in self.origin)
+        if len(origin) != ndim:
+            raise ValueError(f"Grid.origin must have {ndim} entries, got {self.origin!r}")
+        periodic = (False,) * ndim if self.periodic is None else tuple(bool(p) for p in self.periodic)
+        if len(periodic) != ndim:
+            raise ValueError(f"Grid.periodic must have {ndim} entries, got {self.periodic!r}")
+        object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "spacing", spacing)
+        object.__setattr__(self, "origin", origin)
+        object.__setattr__(self, "periodic", periodic)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> tuple[float, ...]:
+        """Extent of the domain per axis (length units)."""
+        return tuple(n * h for n, h in zip(self.shape, self.spacing))
+
+    @property
+    def min_spacing(self) -> float:
+        return min(self.spacing)
+
+    @property
+    def cell_volume(self) -> float:
+        return math.prod(self.spacing)
+
+    def face_shape(self, axis: int) -> tuple[int, ...]:
+        """Array shape of the MAC face field normal to ``axis``."""
+        extra = 0 if self.periodic[axis] else 1
+        return tuple(n + (extra if a == axis else 0) for a, n in enumerate(self.shape))
+
+    @property
+    def face_shapes(self) -> tuple[tuple[int, ...], ...]:
+        return tuple(self.face_shape(a) for a in range(self.ndim))
+
+    def offsets(self, axis: int | None) -> tuple[float, ...]:
+        """Per-axis index offset of a layout: 0.5 for cell centres, 0 along a face's own axis."""
+        return tuple(0.0 if a == axis else 0.5 for a in range(self.ndim))
+
+    def coordinates(self, axis: int | None = None, dtype=None) -> jnp.ndarray:
+        """World coordinates of cell centres (``axis=None``) or of the faces normal to ``axis``.
+
+        Returns an array of shape ``layout_shape + (ndim,)`` (length units).
+        """
+        shape = self.shape if axis is None else self.face_shape(axis)
+        off = self.offsets(axis)
+        axes = [
+            self.origin[a] + (np.arange(shape[a]) + off[a]) * self.spacing[a] for a in range(self.ndim)
+        ]
+        mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        return jnp.asarray(mesh, dtype=dtype)
+
+    def cell_centres(self, dtype=None) -> jnp.ndarray:
+        """World coordinates of the cell centres, shape ``shape + (ndim,)`` (length units)."""
+        return self.coordinates(None, dtype)
+
+    def face_centres(self, axis: int, dtype=None) -> jnp.ndarray:
+        """World coordinates of the faces normal to ``axis``, shape ``face_shape(axis) + (ndim,)``."""
+        return self.coordinates(axis, dtype)
+
+    def coarsen(self) -> "Grid":
+        """The grid with half as many cells per axis (each coarse cell is 2^d fine cells)."""
+        if any(n % 2 for n in self.shape):
+            raise ValueError(f"cannot coarsen a grid of shape {self.shape}: every entry must be even")
+        return Grid(
+            tuple(n // 2 for n in self.shape),
+            tuple(2 * h for h in self.spacing),
+            self.origin,
+            self.periodic,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Stencils on padded arrays (one ghost layer on every side).
+
+
+def take(x: jnp.ndarray, axis: int, start: int, stop: int) -> jnp.ndarray:
+    """``x[start:stop]`` along ``axis`` (a static slice, never a gather)."""
+    idx = [slice(None)] * x.ndim
+    idx[axis] = slice(start, stop)
+    return x[tuple(idx)]
+
+
+def interior(x: jnp.ndarray, skip: int | None = None) -> jnp.ndarray:
+    """Strip the ghost layer from every axis except ``skip``."""
+    idx = tuple(slice(None) if a == skip else slice(1, -1) for a in range(x.ndim))
+    return x[idx]
+
+
+def shifted(x: jnp.ndarray, axis: int, shift: int) -> jnp.ndarray:
+    """The interior of a padded array, displaced by ``shift`` in {-1, 0, 1} along ``axis``."""
+    idx = tuple(
+        slice(1 + shift, x.shape[a] - 1 + shift) if a == axis else slice(1, -1) for a in range(x.ndim)
+    )
+    return x[idx]
+
+
+def laplacian(xp: jnp.ndarray, spacing: tuple[float, ...]) -> jnp.ndarray:
+    """Second-order (2d+1)-point Laplacian of a padded array; returns the interior (units 1/length^2)."""
+    centre = interior(xp)
+    out = jnp.zeros_like(centre)
+    for a, h in enumerate(spacing):
+        out = out + (shifted(xp, a, 1) - 2 * centre + shifted(xp, a, -1)) / (h * h)
+    return out
+
+
+def cell_gradient(xp: jnp.ndarray, axis: int, spacing: float, periodic: bool) -> jnp.ndarray:
+    """Face-normal derivative of a padded cell field along ``axis``: the MAC face layout.
+
+    Face ``i`` is between cells ``i - 1`` and ``i`` (ghosts at ``-1`` and ``n``); second order.
+    """
+    x = interior(xp, skip=axis)
+    d = jnp.diff(x, axis=axis) / spacing  # n + 1 faces, including both boundary faces
+    if periodic:
+        d = take(d, axis, 0, x.shape[axis] - 2)
+    return d
+
+
+def divergence(u: tuple[jnp.ndarray, ...], spacing: tuple[float, ...], periodic: tuple[bool, ...]):
+    """Cell-centred divergence of a MAC face field (units of u per length); second order."""
+    out = 0
+    for a, (ua, h) in enumerate(zip(u, spacing)):
+        if periodic[a]:
+            out = out + (jnp.roll(ua, -1, axis=a) - ua) / h
+        else:
+            n = ua.shape[a]
+            out = out + (take(ua, a, 1, n) - take(ua, a, 0, n - 1)) / h
+    return out
+
+
+def faces_to_cells(ua: jnp.ndarray, axis: int, periodic: bool) -> jnp.ndarray:
+    """Average a face field onto cell centres along its own axis."""
+    if periodic:
+        return 0.5 * (ua + jnp.roll(ua, -1, axis=axis))
+    n = ua.shape[axis]
+    return 0.5 * (take(ua, axis, 1, n) + take(ua, axis, 0, n - 1))
+
+
+def cells_to_faces(xp: jnp.ndarray, axis: int, periodic: bool) -> jnp.ndarray:
+    """Average a padded cell field onto the faces normal to ``axis`` (the MAC face layout)."""
+    x = interior(xp, skip=axis)
+    n = x.shape[axis]
+    avg = 0.5 * (take(x, axis, 1, n) + take(x, axis, 0, n - 1))
+    if periodic:
+        avg = take(avg, axis, 0, n - 2)
+    return avg
+
+
+# ---------------------------------------------------------------------------------------------
+# Sampling.
+
+
+def _index_coordinates(grid: Grid, points: jnp.ndarray, offsets, padded_shape):
+    """Continuous indices of world ``points`` into a padded array with layout ``offsets``."""
+    coords = []
+    for a in range(grid.ndim):
+        s = (points[..., a] - grid.origin[a]) / grid.spacing[a] - offsets[a] + 1.0
+        n_pad = padded_shape[a]
+        if grid.periodic[a]:
+            n = n_pad - 2
+            s = jnp.mod(s - 1.0, n) + 1.0
+        else:
+            s = jnp.clip(s, 0.0, n_pad - 1.0)
+        coords.append(s)
+    return coords
+
+
+def sample(
+    grid: Grid,
+    xp: jnp.ndarray,
+    offsets: tuple[float, ...],
+    points: jnp.ndarray,
+    order: int = 1,
+    with_bounds: bool = False,
+):
+    """Interpolate a padded field at world ``points`` (shape ``(..., ndim)``, length units).
+
+    ``order=1`` is multilinear (second-order accurate); ``order=3`` is Catmull-Rom cubic
+    (fourth-order in smooth regions), clamped to the range of the two nearest samples per axis so
+    that it adds no new extrema. Along closed axes points are clamped to the padded array, so the
+    ghost layer supplies the boundary condition within half a cell outside the domain.
+
+    With ``with_bounds=True`` also returns the minimum and maximum of the 2^d nearest samples
+    (used to clamp MacCormack/BFECC advection).
+    """
+    coords = _index_coordinates(grid, points, offsets, xp.shape)
+    base, frac = [], []
+    for a, s in enumerate(coords):
+        i0 = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, xp.shape[a] - 2)
+        base.append(i0)
+        frac.append(s - i0)
+
+    corners = []
+    for bits in itertools.product((0, 1), repeat=grid.ndim):
+        idx = tuple(b + bit for b, bit in zip(base, bits))
+        corners.append((bits, xp[idx]))
+
+    if order == 1:
+        out = 0
+        for bits, v in corners:
+            w = 1
+            for a, bit in enumerate(bits):
+                w = w * (frac[a] if bit else 1 - frac[a])
+            out = out + w * v
+    elif order == 3:
+        out = _catmull_rom(xp, base, frac)
+    else:
+        raise ValueError(f"sample: order must be 1 or 3, got {order!r}")
+
+    if order == 3 or with_bounds:
+        vals = jnp.stack([v for _, v in corners])
+        lo, hi = vals.min(axis=0), vals.max(axis=0)
+        if order == 3:
+            out = jnp.clip(out, lo, hi)
+        if with_bounds:
+            return out, lo, hi
+    return out
+
+
+def _catmull_rom(xp, base, frac):
+    ndim = len(base)
+    weights = []
+    for t in frac:
+        t2, t3 = t * t, t * t * t
+        weights.append(
+            (
+                -0.5 * t3 + t2 - 0.5 * t,
+                1.5 * t3 - 2.5 * t2 + 1.0,
+                -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+                0.5 * t3 - 0.5 * t2,
+            )
+        )
+    out = 0
+    for offs in itertools.product(range(4), repeat=ndim):
+        idx = tuple(jnp.clip(b + o - 1, 0, xp.shape[a] - 1) for a, (b, o) in enumerate(zip(base, offs)))
+        w = 1
+        for a, o in enumerate(offs):
+            w = w * weights[a][o]
+        out = out + w * xp[idx]
+    return out

@@ -1,0 +1,415 @@
+"""State, Params and Config, and the pure, jitted, differentiable time step.
+
+* :class:`Config` is static and hashable: the grid, boundaries, obstacles, schemes, tolerances.
+* :class:`State` is a pytree of arrays that changes every step: velocity, scalar fields, pressure,
+  time, the time step, and per-step diagnostics.
+* :class:`Params` is a pytree of every constant a user may fit: gravity, buoyancy, viscosity, each
+  field's diffusion coefficient and source. Everything in Params can be differentiated.
+
+``step(state, params, config)`` advances one time step; ``rollout`` scans it, checkpointed in chunks.
+Units: SI-like and consistent (length, time, and scalar units of the user's choosing); velocities
+are length/time, kappa and nu length^2/time, sources (scalar units)/time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from . import boundary as bc
+from .diffusion import diffuse_scalar, diffuse_velocity
+from .fluid.advect import SCHEMES, advect_cells, advect_faces, velocity_sampler
+from .fluid.pressure import PressureConfig, fluid_fractions, project
+from .grid import Grid, cell_gradient, cells_to_faces
+from .shapes import Obstacle
+
+
+@dataclasses.dataclass(frozen=True)
+class ScalarField:
+    """A named scalar carried by the fluid (equation 1).
+
+    Attributes:
+        name: field name (``temperature``, ``smoke``, ``acid``, ``sediment``, ...).
+        diffuse: whether the kappa term is solved (kappa itself lives in Params).
+        advect: whether the field moves with the fluid.
+    """
+
+    name: str
+    diffuse: bool = True
+    advect: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Static description of a simulation (hashable; nothing here is differentiated).
+
+    Attributes:
+        grid: the fluid grid.
+        boundaries: per axis, the (lower, upper) :class:`~jaxerode.boundary.Side`.
+        scalars: the scalar fields, in order.
+        obstacles: rigid solid obstacles in the flow.
+        advection: ``"maccormack"`` (second order, clamped) or ``"semi_lagrangian"``.
+        interpolation: 1 (linear) or 3 (clamped Catmull-Rom cubic).
+        viscosity: solve the viscous term (implicitly); off for inviscid smoke.
+        viscosity_theta, diffusion_theta: 1 = backward Euler, 0.5 = Crank-Nicolson.
+        pressure: the pressure-solve settings.
+        diffusion_rtol: relative residual of the implicit diffusion and viscosity solves.
+        cfl: the largest CFL number ``max|u| dt / dx`` that the outer loop may choose, in (0, 1].
+        pressure_predictor: apply half of the last step's pressure gradient before advection
+            (second order in time for the pressure splitting); off gives the classic first-order
+            advect-then-project splitting.
+        buoyancy_density, buoyancy_temperature: names of the fields that drive buoyancy, if any.
+    """
+
+    grid: Grid
+    boundaries: bc.Boundaries | None = None
+    scalars: tuple[ScalarField, ...] = ()
+    obstacles: tuple[Obstacle, ...] = ()
+    advection: str = "maccormack"
+    interpolation: int = 1
+    viscosity: bool = False
+    viscosity_theta: float = 1.0
+    diffusion_theta: float = 1.0
+    pressure: PressureConfig = PressureConfig()
+    diffusion_rtol: float = 1e-6
+    cfl: float = 0.9
+    pressure_predictor: bool = True
+    buoyancy_density: str | None = None
+    buoyancy_temperature: str | None = None
+
+    def __post_init__(self):
+        g = self.grid
+        if self.boundaries is None:
+            sides = bc.periodic_box(g.ndim) if all(g.periodic) else bc.closed_box(g.ndim)
+            object.__setattr__(self, "boundaries", sides)
+        bc.check_boundaries(g, self.boundaries)
+        object.__setattr__(self, "scalars", tuple(self.scalars))
+        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        names = [s.name for s in self.scalars]
+        if len(set(names)) != len(names):
+            raise ValueError(f"Config.scalars: field names must be unique, got {names}")
+        if self.advection not in SCHEMES:
+            raise ValueError(f"Config.advection must be one of {SCHEMES}, got {self.advection!r}")
+        if self.interpolation not in (1, 3):
+            raise ValueError(f"Config.interpolation must be 1 or 3, got {self.interpolation!r}")
+        if not (0 < self.cfl <= 1):
+            raise ValueError(f"Config.cfl must be in (0, 1], got {self.cfl!r}")
+        for name in ("viscosity_theta", "diffusion_theta"):
+            th = getattr(self, name)
+            if not 0.5 <= th <= 1.0:
+                raise ValueError(f"Config.{name} must be in [0.5, 1], got {th!r}")
+        for key in ("buoyancy_density", "buoyancy_temperature"):
+            field = getattr(self, key)
+            if field is not None and field not in names:
+                raise ValueError(f"Config.{key} names field {field!r}, but the fields are {names}")
+        for i, ob in enumerate(self.obstacles):
+            if ob.ndim != g.ndim:
+                raise ValueError(f"Config.obstacles[{i}] is {ob.ndim}D but the grid is {g.ndim}D")
+
+    @property
+    def scalar_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.scalars)
+
+
+class Params(eqx.Module):
+    """Every constant a user may fit (all differentiable).
+
+    Attributes:
+        gravity: gravity vector (length/time^2), sets the direction of buoyancy.
+        buoyancy_density: alpha, force per unit of the density field per unit gravity (1/[field]).
+        buoyancy_temperature: beta, thermal expansion (1/[temperature]).
+        ambient_temperature: temperature at which the temperature field is neutrally buoyant.
+        viscosity: kinematic viscosity nu (length^2/time), used when Config.viscosity.
+        density: fluid density rho (mass/length^3), to report pressure in physical units.
+        kappa: diffusion coefficient per field (length^2/time).
+        sources: source rate per field, a cell field ([field]/time).
+    """
+
+    gravity: Float[Array, " d"]
+    buoyancy_density: Float[Array, ""]
+    buoyancy_temperature: Float[Array, ""]
+    ambient_temperature: Float[Array, ""]
+    viscosity: Float[Array, ""]
+    density: Float[Array, ""]
+    kappa: dict[str, Float[Array, ""]]
+    sources: dict[str, Float[Array, "..."]]
+
+
+class State(eqx.Module):
+    """Everything that changes from step to step.
+
+    Attributes:
+        u: MAC velocity, one face array per axis (length/time).
+        scalars: the fields of Config.scalars by name.
+        pressure: pressure (force/area when Params.density is in mass/length^3).
+        t: time (time). dt: the step (time). step: the steps taken.
+        pressure_iterations, pressure_residual: PCG iterations and relative residual of the last step.
+        cfl: ``max|u| dt / dx`` of the last step's velocity.
+        nan_step: per field (``"velocity"``, ``"pressure"``, then each scalar) the first step at
+            which it held a NaN or infinity, or -1.
+    """
+
+    u: tuple[Float[Array, "..."], ...]
+    scalars: dict[str, Float[Array, "..."]]
+    pressure: Float[Array, "..."]
+    t: Float[Array, ""]
+    dt: Float[Array, ""]
+    step: Int[Array, ""]
+    pressure_iterations: Int[Array, ""]
+    pressure_residual: Float[Array, ""]
+    cfl: Float[Array, ""]
+    nan_step: Int[Array, " f"]
+
+
+def field_names(config: Config) -> tuple[str, ...]:
+    """Names in the order of ``State.nan_step``."""
+    return ("velocity", "pressure") + config.scalar_names
+
+
+def make_params(config: Config, **values) -> Params:
+    """Params with defaults (no gravity, no buoyancy, nu = 0, rho = 1, kappa = 0, no sources),
+    overridden by ``values`` (``kappa`` and ``sources`` as dicts by field name)."""
+    dtype = jnp.result_type(float)
+    g = config.grid
+    names = config.scalar_names
+    kappa = {n: jnp.asarray(0.0, dtype) for n in names}
+    for n, v in (values.pop("kappa", None) or {}).items():
+        if n not in names:
+            raise ValueError(f"make_params: kappa names field {n!r}, but the fields are {list(names)}")
+        kappa[n] = jnp.asarray(v, dtype)
+    sources = {n: jnp.zeros(g.shape, dtype) for n in names}
+    for n, v in (values.pop("sources", None) or {}).items():
+        if n not in names:
+            raise ValueError(f"make_params: sources names field {n!r}, but the fields are {list(names)}")
+        sources[n] = jnp.broadcast_to(jnp.asarray(v, dtype), g.shape)
+    defaults = dict(
+        gravity=jnp.zeros(g.ndim, dtype),
+        buoyancy_density=0.0,
+        buoyancy_temperature=0.0,
+        ambient_temperature=0.0,
+        viscosity=0.0,
+        density=1.0,
+    )
+    for k in values:
+        if k not in defaults:
+            raise ValueError(f"make_params: unknown parameter {k!r}; known: {sorted(defaults)}")
+    defaults.update(values)
+    defaults = {k: jnp.asarray(v, dtype) for k, v in defaults.items()}
+    if defaults["gravity"].shape != (g.ndim,):
+        raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
+    return Params(kappa=kappa, sources=sources, **defaults)
+
+
+def make_state(config: Config, u=None, scalars=None, dt: float = 0.0, t: float = 0.0) -> State:
+    """A State at rest (or with the given MAC velocity and fields), time ``t`` and step ``dt``."""
+    dtype = jnp.result_type(float)
+    g = config.grid
+    if u is None:
+        u = tuple(jnp.zeros(g.face_shape(a), dtype) for a in range(g.ndim))
+    u = tuple(jnp.asarray(c, dtype) for c in u)
+    for a, c in enumerate(u):
+        if c.shape != g.face_shape(a):
+            raise ValueError(f"make_state: u[{a}] must have shape {g.face_shape(a)}, got {c.shape}")
+    u = bc.fix_normal_velocity(u, g, config.boundaries)
+    fields = {n: jnp.zeros(g.shape, dtype) for n in config.scalar_names}
+    for n, v in (scalars or {}).items():
+        if n not in fields:
+            raise ValueError(f"make_state: field {n!r} is not one of {list(config.scalar_names)}")
+        v = jnp.broadcast_to(jnp.asarray(v, dtype), g.shape)
+        fields[n] = v
+    return State(
+        u=u,
+        scalars=fields,
+        pressure=jnp.zeros(g.shape, dtype),
+        t=jnp.asarray(t, dtype),
+        dt=jnp.asarray(dt, dtype),
+        step=jnp.asarray(0, jnp.int32),
+        pressure_iterations=jnp.asarray(0, jnp.int32),
+        pressure_residual=jnp.asarray(0.0, dtype),
+        cfl=jnp.asarray(0.0, dtype),
+        nan_step=jnp.full((len(field_names(config)),), -1, jnp.int32),
+    )
+
+
+def obstacle_fields(config: Config, t, dtype):
+    """Signed distance of the union of obstacles at cell centres (or None) and their MAC velocity."""
+    g = config.grid
+    if not config.obstacles:
+        return None, tuple(jnp.zeros(g.face_shape(a), dtype) for a in range(g.ndim))
+    x = g.cell_centres(dtype)
+    phi = functools.reduce(jnp.minimum, [ob.signed_distance(x, t) for ob in config.obstacles])
+    u_solid = []
+    for a in range(g.ndim):
+        xf = g.face_centres(a, dtype)
+        # Each face takes the velocity of the nearest obstacle.
+        dists = jnp.stack([ob.signed_distance(xf, t) for ob in config.obstacles])
+        vels = jnp.stack([ob.velocity_at(xf, t)[..., a] for ob in config.obstacles])
+        nearest = jnp.argmin(dists, axis=0)
+        u_solid.append(jnp.take_along_axis(vels, nearest[None], axis=0)[0])
+    return phi, tuple(u_solid)
+
+
+def max_speed(u) -> jnp.ndarray:
+    """Largest |u| component on the MAC grid (length/time)."""
+    return functools.reduce(jnp.maximum, [jnp.max(jnp.abs(c)) for c in u])
+
+
+def step(state: State, params: Params, config: Config) -> State:
+    """Advance one time step ``state.dt``: the paper's operator splitting, in order.
+
+    advect (velocity and fields, MacCormack or semi-Lagrangian, RK2 back-trace) -> sources ->
+    buoyancy -> viscosity (implicit) -> pressure projection (multigrid PCG) -> diffusion of each
+    field (implicit). Pure, jit-able, and differentiable in forward and reverse mode.
+    """
+    g, bcs = config.grid, config.boundaries
+    dt = state.dt
+    dtype = state.pressure.dtype
+    t_new = state.t + dt
+
+    # Obstacles at the end of the step: the projection enforces the new boundary.
+    solid_phi, u_solid = obstacle_fields(config, t_new, dtype)
+    fractions = fluid_fractions(g, bcs, solid_phi, dtype)
+    flux_u = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, state.u, u_solid))
+    velocity = velocity_sampler(g, bcs, flux_u)
+
+    # Advection.
+    scalars = dict(state.scalars)
+    for field in config.scalars:
+        if field.advect:
+            scalars[field.name] = advect_cells(
+                scalars[field.name], g, bcs, velocity, dt, config.advection, config.interpolation, field.name
+            )
+    # Half of the last pressure gradient acts before advection and the projection supplies the
+    # other half at the arrival point: the pressure then acts at both ends of each characteristic
+    # (the trapezoidal rule), which removes the O(dt) splitting error of advect-then-project.
+    q_half = 0.5 * state.pressure * dt / params.density
+    u = state.u
+    if config.pressure_predictor:
+        u = _apply_gradient(u, q_half, fractions, u_solid, config)
+    u = advect_faces(u, g, bcs, velocity, dt, config.advection, config.interpolation)
+
+    # Sources.
+    for name in config.scalar_names:
+        scalars[name] = scalars[name] + dt * params.sources[name]
+
+    # Buoyancy (Boussinesq): acceleration g (alpha rho_s - beta (T - T_ambient)).
+    if config.buoyancy_density or config.buoyancy_temperature:
+        b = jnp.zeros(g.shape, dtype)
+        if config.buoyancy_density:
+            b = b + params.buoyancy_density * scalars[config.buoyancy_density]
+        if config.buoyancy_temperature:
+            b = b - params.buoyancy_temperature * (
+                scalars[config.buoyancy_temperature] - params.ambient_temperature
+            )
+        bp = bc.pad_cells(b, g, bcs)
+        u = tuple(
+            ua + dt * params.gravity[a] * cells_to_faces(bp, a, g.periodic[a]) for a, ua in enumerate(u)
+        )
+    u = bc.fix_normal_velocity(u, g, bcs)
+
+    # Viscosity.
+    if config.viscosity:
+        u, _ = diffuse_velocity(
+            u, params.viscosity * dt, g, bcs, fractions, config.viscosity_theta, config.diffusion_rtol
+        )
+
+    # Pressure projection; the warm start is last step's pressure in the new step's units.
+    share = 0.5 if config.pressure_predictor else 1.0
+    q0 = share * state.pressure * dt / params.density
+    u, q, pstats = project(u, g, bcs, fractions, u_solid, q0, config.pressure)
+    pressure = q * params.density / (share * jnp.where(dt > 0, dt, 1.0))
+
+    # Diffusion of each field.
+    for field in config.scalars:
+        if field.diffuse:
+            scalars[field.name], _ = diffuse_scalar(
+                scalars[field.name],
+                params.kappa[field.name] * dt,
+                g,
+                bcs,
+                fractions,
+                field.name,
+                config.diffusion_theta,
+                config.diffusion_rtol,
+            )
+
+    k = state.step + 1
+    fields = (u, pressure) + tuple(scalars[n] for n in config.scalar_names)
+    bad = jnp.stack(
+        [~functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(c)) for c in jax.tree.leaves(f)]) for f in fields]
+    )
+    nan_step = jnp.where((state.nan_step < 0) & bad, state.step, state.nan_step)
+    return State(
+        u=u,
+        scalars=scalars,
+        pressure=pressure,
+        t=t_new,
+        dt=dt,
+        step=k,
+        pressure_iterations=pstats["num_steps"].astype(jnp.int32),
+        pressure_residual=pstats["residual"].astype(dtype),
+        cfl=max_speed(state.u) * dt / g.min_spacing,
+        nan_step=nan_step,
+    )
+
+
+def _apply_gradient(u, q, fractions, u_solid, config):
+    """``u - grad q`` on the faces the projection may change (as ``project`` applies it)."""
+    g, bcs = config.grid, config.boundaries
+    qp = bc.pad_pressure(q, g, bcs)
+    out = []
+    for a, (ua, f, us) in enumerate(zip(u, fractions, u_solid)):
+        m = bc.boundary_face_mask(g, bcs, a, ua.dtype)
+        ua = ua - m * cell_gradient(qp, a, g.spacing[a], g.periodic[a])
+        out.append(jnp.where(f > 0, ua, us))
+    return tuple(out)
+
+
+def make_step(config: Config):
+    """``step(state, params) -> state`` for this Config, jitted."""
+    return jax.jit(functools.partial(step, config=config))
+
+
+def rollout(state: State, params: Params, config: Config, n_steps: int, chunk: int | None = None, observe=None):
+    """Take ``n_steps`` steps with ``lax.scan``, checkpointed every ``chunk`` steps.
+
+    Reverse-mode memory grows with ``n_steps / chunk + chunk`` states instead of ``n_steps``: the
+    outer scan keeps one state per chunk and each chunk is recomputed during the backward pass
+    (``jax.checkpoint``). Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree``
+    also returns the stacked observations after every step.
+
+    Returns ``state`` or ``(state, observations)``.
+    """
+    if n_steps < 0:
+        raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
+    chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
+    obs_fn = observe if observe is not None else (lambda s: None)
+
+    def one(s, _):
+        s = step(s, params, config)
+        return s, obs_fn(s)
+
+    def scan_steps(length):
+        return jax.checkpoint(lambda s: jax.lax.scan(one, s, None, length=length))
+
+    def blocks(s, count):
+        return jax.lax.scan(lambda s, _: scan_steps(chunk)(s), s, None, length=count)
+
+    n_blocks, rest = divmod(n_steps, chunk)
+    outs = []
+    if n_blocks:
+        state, obs = blocks(state, n_blocks)
+        outs.append(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), obs))
+    if rest:
+        state, obs = scan_steps(rest)(state)
+        outs.append(obs)
+    if observe is None:
+        return state
+    obs = jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
+    return state, obs
