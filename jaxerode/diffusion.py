@@ -79,7 +79,7 @@ def diffuse_velocity(u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0
         def lap(v, a=a):
             return laplacian(pad_face(v, a, grid, bcs), grid.spacing)
 
-        free = boundary_face_mask(grid, bcs, a, ua.dtype) * (fractions[a] > 0)
+        free = boundary_face_mask(grid, bcs, a, ua.dtype) * (fractions[a] > 0).astype(ua.dtype)
         new, stats = implicit_diffuse(ua, nu_dt, lap, free, theta, bound, rtol, max_steps)
         out.append(new)
         steps = steps + stats["num_steps"]

@@ -244,7 +244,7 @@ def sample(
     for a, s in enumerate(coords):
         i0 = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, xp.shape[a] - 2)
         base.append(i0)
-        frac.append(s - i0)
+        frac.append(s - i0.astype(s.dtype))
 
     corners = []
     for bits in itertools.product((0, 1), repeat=grid.ndim):

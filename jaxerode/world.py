@@ -54,7 +54,8 @@ class Config:
         boundaries: per axis, the (lower, upper) :class:`~jaxerode.boundary.Side`.
         scalars: the scalar fields, in order.
         obstacles: rigid solid obstacles in the flow.
-        advection: ``"maccormack"`` (second order, clamped) or ``"semi_lagrangian"``.
+        advection: ``"maccormack"`` (second order, clamped), ``"maccormack_unclamped"`` (second
+            order, smooth: the choice for fitting) or ``"semi_lagrangian"`` (first order, smooth).
         interpolation: 1 (linear) or 3 (clamped Catmull-Rom cubic).
         viscosity: solve the viscous term (implicitly); off for inviscid smoke.
         viscosity_theta, diffusion_theta: 1 = backward Euler, 0.5 = Crank-Nicolson.

@@ -7,6 +7,12 @@ interpolation error accumulates per step). ``"maccormack"`` adds the MacCormack 
 et al. (2008): advect forward, advect the result back, and correct by half the round-trip error;
 second order in smooth regions, clamped to the values of the departure stencil so that it adds no
 new extrema (where the clamp acts it falls back towards first order).
+
+The clamp is a limiter with kinks: where the corrected value ties with a bound (structurally common,
+for example on a field that is flat or at rest) the step has no derivative, and central differences
+and automatic differentiation disagree. ``"maccormack_unclamped"`` drops the clamp: smooth, so its
+derivatives match finite differences, at the price of small over- and undershoots near steep fronts.
+Use it (or ``"semi_lagrangian"``) when fitting.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import jax.numpy as jnp
 from ..boundary import Boundaries, pad_cells, pad_face
 from ..grid import Grid, sample
 
-SCHEMES = ("semi_lagrangian", "maccormack")
+SCHEMES = ("semi_lagrangian", "maccormack", "maccormack_unclamped")
 
 
 def velocity_sampler(grid: Grid, bcs: Boundaries, u) -> Callable[[jnp.ndarray], jnp.ndarray]:
@@ -46,9 +52,12 @@ def _advect(grid, q, pad, offsets, points, velocity, dt, scheme, order):
     depart = backtrace(points, velocity, dt)
     if scheme == "semi_lagrangian":
         return sample(grid, pad(q), offsets, depart, order)
-    fwd, lo, hi = sample(grid, pad(q), offsets, depart, order, with_bounds=True)
+    clamp = scheme == "maccormack"
+    out = sample(grid, pad(q), offsets, depart, order, with_bounds=clamp)
+    fwd = out[0] if clamp else out
     back = sample(grid, pad(fwd), offsets, backtrace(points, velocity, -dt), order)
-    return jnp.clip(fwd + 0.5 * (q - back), lo, hi)
+    corrected = fwd + 0.5 * (q - back)
+    return jnp.clip(corrected, out[1], out[2]) if clamp else corrected
 
 
 def advect_cells(S, grid: Grid, bcs: Boundaries, velocity, dt, scheme="maccormack", order=1, name=""):

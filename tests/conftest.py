@@ -1,0 +1,13 @@
+"""Test-wide settings: float64 (the validation tolerances and the finite-difference gradient
+checks need it), strict dtype promotion, and JAX's persistent compilation cache, since
+compilation dominates the time of small tests."""
+
+import os
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+_cache = os.environ.get("JAXERODE_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

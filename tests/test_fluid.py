@@ -1,0 +1,189 @@
+"""Validation of the incompressible fluid core against analytic solutions and published data."""
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxerode as je
+from jaxerode.boundary import fix_normal_velocity
+from jaxerode.fluid.pressure import flux_divergence, fluid_fractions, project
+from jaxerode.world import obstacle_fields
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
+
+
+# --------------------------------------------------------------------------------------------
+# Taylor-Green vortex: u = sin x cos y, v = -cos x sin y on [0, 2 pi]^2, periodic, decaying as
+# exp(-2 nu t) (kinetic energy exp(-4 nu t)).
+
+NU = 0.1
+T_EFOLD = 1.0 / (4.0 * NU)  # one e-folding of the kinetic energy
+
+
+@functools.lru_cache(maxsize=None)
+def taylor_green(n, cfl=0.5):
+    g = je.Grid((n, n), 2 * np.pi / n, periodic=(True, True))
+    cfg = je.Config(g, viscosity=True, viscosity_theta=0.5, advection="maccormack")
+    xu, xv = g.face_centres(0), g.face_centres(1)
+    u0 = jnp.sin(xu[..., 0]) * jnp.cos(xu[..., 1])
+    v0 = -jnp.cos(xv[..., 0]) * jnp.sin(xv[..., 1])
+    steps = int(np.ceil(T_EFOLD / (cfl * g.spacing[0])))
+    state = je.make_state(cfg, (u0, v0), dt=T_EFOLD / steps)
+    params = je.make_params(cfg, viscosity=NU)
+    out = jax.jit(lambda s: je.rollout(s, params, cfg, steps))(state)
+    decay = np.exp(-2 * NU * T_EFOLD)
+    err = max(float(jnp.max(jnp.abs(out.u[0] - decay * u0))), float(jnp.max(jnp.abs(out.u[1] - decay * v0))))
+    ke = lambda s: 0.5 * sum(float(jnp.mean(c**2)) for c in s.u)  # noqa: E731
+    return ke(out) / ke(state), err
+
+
+def test_taylor_green_energy_decay():
+    ratio, _ = taylor_green(64)
+    exact = np.exp(-4 * NU * T_EFOLD)
+    assert abs(ratio / exact - 1) < 0.02, ratio / exact
+
+
+def test_taylor_green_convergence_order():
+    errs = [taylor_green(n)[1] for n in (32, 64, 128)]
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(orders >= 1.0), (errs, orders)
+
+
+# --------------------------------------------------------------------------------------------
+# Projection: the discrete divergence of the face fluxes vanishes.
+
+
+def _random_velocity(grid, bcs, seed=0):
+    key = jax.random.PRNGKey(seed)
+    u = tuple(jax.random.normal(jax.random.fold_in(key, a), grid.face_shape(a)) for a in range(grid.ndim))
+    return fix_normal_velocity(u, grid, bcs)
+
+
+def _divergence_ratio(cfg, t=0.3, seed=0, preconditioner="multigrid"):
+    g, bcs = cfg.grid, cfg.boundaries
+    dtype = jnp.float64
+    phi, u_solid = obstacle_fields(cfg, t, dtype)
+    fr = fluid_fractions(g, bcs, phi, dtype)
+    u = _random_velocity(g, bcs, seed)
+    pc = je.PressureConfig(rtol=1e-8, preconditioner=preconditioner, max_iterations=2000)
+    un, _, stats = jax.jit(lambda u: project(u, g, bcs, fr, u_solid, jnp.zeros(g.shape), pc))(u)
+    div = flux_divergence(un, g, fr, u_solid)
+    umax = max(float(jnp.max(jnp.abs(c))) for c in un)
+    assert float(stats["residual"]) <= 1e-8
+    return float(jnp.max(jnp.abs(div))) / (umax / g.min_spacing), int(stats["num_steps"])
+
+
+PROJECTION_CASES = {
+    "closed_2d": dict(shape=(32, 32)),
+    "still_obstacle_2d": dict(shape=(32, 32), obstacles=(je.Obstacle("sphere", (0.5, 0.5), (0.2,)),)),
+    "moving_obstacles_2d": dict(
+        shape=(32, 32),
+        obstacles=(
+            # apart at t = 0.3: overlapping solids with different motions have no rigid union
+            je.Obstacle("sphere", (0.25, 0.5), (0.15,), velocity=(0.3, -0.2)),
+            je.Obstacle("box", (0.75, 0.5), (0.08, 0.15), angular_velocity=3.0),
+        ),
+    ),
+    "moving_lid_2d": dict(shape=(32, 32), lid=True),
+    "channel_2d": dict(shape=(48, 16), channel=True, obstacles=(je.Obstacle("sphere", (0.5, 0.17), (0.08,)),)),
+    "moving_obstacle_3d": dict(
+        shape=(16, 16, 16),
+        obstacles=(je.Obstacle("cylinder", (0.5, 0.5, 0.5), (0.2, 0.3), angular_velocity=(1.0, 0.0, 2.0)),),
+    ),
+}
+
+
+def _case_config(shape, obstacles=(), lid=False, channel=False):
+    g = je.Grid(shape, 1.0 / shape[0])
+    sides = [[je.Side(), je.Side()] for _ in shape]
+    if lid:
+        sides[1][1] = je.Side(velocity=(1.0, 0.0))
+    if channel:
+        sides[0] = [je.Side("inflow", speed=1.0, profile="parabolic"), je.Side("open")]
+    return je.Config(g, tuple(tuple(s) for s in sides), obstacles=obstacles)
+
+
+@pytest.mark.parametrize("case", sorted(PROJECTION_CASES))
+def test_projection_divergence_free(case):
+    ratio, _ = _divergence_ratio(_case_config(**PROJECTION_CASES[case]))
+    assert ratio < 1e-5, ratio
+
+
+def test_multigrid_needs_far_fewer_iterations_than_jacobi():
+    cfg = _case_config(**PROJECTION_CASES["still_obstacle_2d"])
+    _, it_mg = _divergence_ratio(cfg, preconditioner="multigrid")
+    _, it_j = _divergence_ratio(cfg, preconditioner="jacobi")
+    assert it_mg * 4 < it_j, (it_mg, it_j)
+
+
+def test_projection_keeps_solid_velocity_inside_obstacles():
+    cfg = _case_config(**PROJECTION_CASES["moving_obstacles_2d"])
+    g, bcs = cfg.grid, cfg.boundaries
+    phi, u_solid = obstacle_fields(cfg, 0.3, jnp.float64)
+    fr = fluid_fractions(g, bcs, phi, jnp.float64)
+    un, _, _ = project(_random_velocity(g, bcs), g, bcs, fr, u_solid, jnp.zeros(g.shape), je.PressureConfig())
+    for a in range(2):
+        inside = fr[a] == 0
+        assert int(inside.sum()) > 10
+        np.testing.assert_allclose(np.asarray(un[a])[inside], np.asarray(u_solid[a])[inside])
+
+
+# --------------------------------------------------------------------------------------------
+# Lid-driven cavity at Re = 100 against Ghia, Ghia and Shin (1982), Tables I and II.
+
+
+def test_lid_driven_cavity_matches_ghia():
+    n = 128
+    g = je.Grid((n, n), 1.0 / n)
+    bcs = ((je.Side(), je.Side()), (je.Side(), je.Side(velocity=(1.0, 0.0))))
+    cfg = je.Config(g, bcs, viscosity=True, advection="maccormack")
+    params = je.make_params(cfg, viscosity=0.01)  # Re = U L / nu = 100
+    dt = 0.9 / n
+    state = je.make_state(cfg, dt=dt)
+    advance = jax.jit(lambda s: je.rollout(s, params, cfg, int(round(2.0 / dt))))
+    for _ in range(8):  # t = 16: the flow is steady to 1e-4 per two time units
+        previous, state = state, advance(state)
+    change = float(jnp.max(jnp.abs(state.u[0] - previous.u[0])))
+    assert change < 1e-3, change
+
+    ref = np.loadtxt(os.path.join(DATA, "ghia1982_re100_re1000.csv"), delimiter=",", comments="#")
+    centres = np.concatenate([[0.0], (np.arange(n) + 0.5) / n, [1.0]])
+    u_line = np.concatenate([[0.0], np.asarray(state.u[0])[n // 2, :], [1.0]])  # faces on x = 0.5
+    v_line = np.concatenate([[0.0], np.asarray(state.u[1])[:, n // 2], [0.0]])  # faces on y = 0.5
+    err_u = np.abs(np.interp(ref[:, 0], centres, u_line) - ref[:, 1])
+    err_v = np.abs(np.interp(ref[:, 3], centres, v_line) - ref[:, 4])
+    assert err_u.max() < 0.02, err_u
+    assert err_v.max() < 0.02, err_v
+
+
+# --------------------------------------------------------------------------------------------
+# Channel (plane Poiseuille) flow: parabolic inflow, open outflow, no-slip walls.
+
+
+def test_channel_flow_poiseuille():
+    nx, ny, H = 64, 16, 1.0
+    g = je.Grid((nx, ny), H / ny)
+    umax, nu = 1.0, 0.1
+    bcs = ((je.Side("inflow", speed=umax, profile="parabolic"), je.Side("open")), (je.Side(), je.Side()))
+    cfg = je.Config(g, bcs, viscosity=True)
+    params = je.make_params(cfg, viscosity=nu, density=1.0)
+    dt = 0.5 * g.spacing[0] / umax
+    state = je.make_state(cfg, dt=dt)
+    state = jax.jit(lambda s: je.rollout(s, params, cfg, 1200))(state)
+    y = (np.arange(ny) + 0.5) * g.spacing[1]
+    # The discrete profile of the inflow: 4 s (1 - s) at the cell centres.
+    exact = umax * 4 * (y / H) * (1 - y / H)
+    u = np.asarray(state.u[0])
+    for i in (nx // 2, 3 * nx // 4):
+        np.testing.assert_allclose(u[i], exact, atol=0.02 * umax)
+    # mass flux is the same through every cross-section
+    flux = u.sum(axis=1) * g.spacing[1]
+    np.testing.assert_allclose(flux, flux[0], rtol=1e-4)
+    # pressure gradient: dp/dx = rho nu u'' = -8 rho nu umax / H^2, in the fully developed part
+    p = np.asarray(state.pressure)
+    dpdx = np.gradient(p.mean(axis=1), g.spacing[0])[nx // 4 : 3 * nx // 4]
+    np.testing.assert_allclose(dpdx, -8 * nu * umax / H**2, rtol=0.03)
