@@ -294,3 +294,53 @@ def _catmull_rom(xp, base, frac):
             w = w * weights[a][o]
         out = out + w * xp[idx]
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Interpolation at points displaced by at most one cell from a layout's own sample points.
+
+
+def neighbours(xp: jnp.ndarray):
+    """All 3^d shifted copies of the interior of a padded array, keyed by offset in {-1, 0, 1}^d."""
+    out = {}
+    for offs in itertools.product((-1, 0, 1), repeat=xp.ndim):
+        idx = tuple(slice(1 + o, xp.shape[a] - 1 + o) for a, o in enumerate(offs))
+        out[offs] = xp[idx]
+    return out
+
+
+def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
+    """Multilinear interpolation of a padded field at its own sample points displaced by ``disp``.
+
+    ``disp`` holds one array per axis, the displacement in cells, clipped to [-1, 1] (the CFL bound
+    keeps a time step's displacement within one cell). Equal to :func:`sample` with ``order=1`` at
+    those points, but built from shifted slices with hat weights instead of gathers, which is several
+    times faster on CPU. With ``with_bounds=True`` also returns the minimum and maximum of the 2^d
+    samples of the cell that contains each displaced point.
+    """
+    disp = [jnp.clip(s, -1.0, 1.0) for s in disp]
+    hats = [(jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0)) for s in disp]
+    nb = neighbours(xp)
+    out = 0
+    for offs, v in nb.items():
+        w = 1
+        for a, o in enumerate(offs):
+            w = w * hats[a][o + 1]
+        out = out + w * v
+    if not with_bounds:
+        return out
+    # The containing cell spans offsets {0, sign(s)} per axis (sign(0) = +1, as floor() does).
+    ahead = [s >= 0 for s in disp]
+    lo = hi = nb[(0,) * xp.ndim]
+    for offs, v in nb.items():
+        inside = True
+        for a, o in enumerate(offs):
+            if o == 1:
+                inside = inside & ahead[a]
+            elif o == -1:
+                inside = inside & ~ahead[a]
+        if inside is True:
+            continue
+        lo = jnp.where(inside, jnp.minimum(lo, v), lo)
+        hi = jnp.where(inside, jnp.maximum(hi, v), hi)
+    return out, lo, hi

@@ -24,7 +24,7 @@ from jaxtyping import Array, Float, Int
 
 from . import boundary as bc
 from .diffusion import diffuse_scalar, diffuse_velocity
-from .fluid.advect import SCHEMES, advect_cells, advect_faces, velocity_sampler
+from .fluid.advect import SCHEMES, advect_cells, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, project
 from .grid import Grid, cell_gradient, cells_to_faces
 from .shapes import Obstacle
@@ -277,14 +277,13 @@ def step(state: State, params: Params, config: Config) -> State:
     solid_phi, u_solid = obstacle_fields(config, t_new, dtype)
     fractions = fluid_fractions(g, bcs, solid_phi, dtype)
     flux_u = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, state.u, u_solid))
-    velocity = velocity_sampler(g, bcs, flux_u)
 
     # Advection.
     scalars = dict(state.scalars)
     for field in config.scalars:
         if field.advect:
             scalars[field.name] = advect_cells(
-                scalars[field.name], g, bcs, velocity, dt, config.advection, config.interpolation, field.name
+                scalars[field.name], g, bcs, flux_u, dt, config.advection, config.interpolation, field.name
             )
     # Half of the last pressure gradient acts before advection and the projection supplies the
     # other half at the arrival point: the pressure then acts at both ends of each characteristic
@@ -293,7 +292,7 @@ def step(state: State, params: Params, config: Config) -> State:
     u = state.u
     if config.pressure_predictor:
         u = _apply_gradient(u, q_half, fractions, u_solid, config)
-    u = advect_faces(u, g, bcs, velocity, dt, config.advection, config.interpolation)
+    u = advect_faces(u, g, bcs, flux_u, dt, config.advection, config.interpolation)
 
     # Sources.
     for name in config.scalar_names:

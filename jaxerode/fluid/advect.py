@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 
 from ..boundary import Boundaries, pad_cells, pad_face
-from ..grid import Grid, sample
+from ..grid import Grid, faces_to_cells, sample, sample_displaced
 
 SCHEMES = ("semi_lagrangian", "maccormack", "maccormack_unclamped")
 
@@ -39,39 +39,104 @@ def velocity_sampler(grid: Grid, bcs: Boundaries, u) -> Callable[[jnp.ndarray], 
     return at
 
 
+def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
+    """The MAC velocity at the sample points of a layout (cell centres, or the faces normal to
+    ``axis``), by averaging its two or four nearest faces: slices only, no interpolation."""
+    if axis is None:
+        return tuple(faces_to_cells(ub, b, grid.periodic[b]) for b, ub in enumerate(u))
+    out = []
+    for b, ub in enumerate(u):
+        if b == axis:
+            out.append(ub)
+            continue
+        up = pad_face(ub, b, grid, bcs)
+        m = grid.face_shape(axis)[axis]
+        lo, hi = [], []
+        for c in range(grid.ndim):
+            n = grid.shape[c]
+            if c == axis:  # the b-faces half a cell either side of the axis-face
+                lo.append(slice(0, m))
+                hi.append(slice(1, m + 1))
+            elif c == b:  # the b-faces below and above the axis-face's cell centre
+                lo.append(slice(1, n + 1))
+                hi.append(slice(2, n + 2))
+            else:
+                lo.append(slice(1, n + 1))
+                hi.append(slice(1, n + 1))
+        corners = 0
+        for pick_a in (lo, hi):
+            for pick_b in (lo, hi):
+                idx = tuple(pick_a[c] if c == axis else pick_b[c] if c == b else lo[c] for c in range(grid.ndim))
+                corners = corners + up[idx]
+        out.append(0.25 * corners)
+    return tuple(out)
+
+
+def _pad_plain(x, grid: Grid):
+    """Ghosts for a trace velocity: wrap on periodic axes, copy the edge elsewhere."""
+    widths = [(1, 1)] * x.ndim
+    out = x
+    for a in range(grid.ndim):
+        mode = "wrap" if grid.periodic[a] else "edge"
+        w = [(0, 0)] * x.ndim
+        w[a] = widths[a]
+        out = jnp.pad(out, w, mode=mode)
+    return out
+
+
+def trace_displacement(vel, grid: Grid, dt):
+    """Displacement in cells from each sample point to its departure point after ``dt`` (RK2
+    midpoint rule), with ``vel`` the velocity on the same layout; each stage is clipped to one cell,
+    the most a step within the CFL bound can move."""
+    h = grid.spacing
+    half = [-0.5 * dt * v / h[a] for a, v in enumerate(vel)]
+    padded = [_pad_plain(v, grid) for v in vel]
+    return [-dt * sample_displaced(vp, half) / h[a] for a, vp in enumerate(padded)]
+
+
 def backtrace(points, velocity, dt):
     """Departure points of ``points`` after ``dt`` (time) through ``velocity``: RK2 midpoint rule."""
     mid = points - 0.5 * dt * velocity(points)
     return points - dt * velocity(mid)
 
 
-def _advect(grid, q, pad, offsets, points, velocity, dt, scheme, order):
-    """Advect the values ``q`` of one field; ``pad`` adds its boundary ghost layer."""
+def _advect(grid, q, pad, axis, u_flux, bcs, dt, scheme, order):
+    """Advect the values ``q`` of one field on the layout ``axis``; ``pad`` adds its ghost layer."""
     if scheme not in SCHEMES:
         raise ValueError(f"advection scheme must be one of {SCHEMES}, got {scheme!r}")
-    depart = backtrace(points, velocity, dt)
-    if scheme == "semi_lagrangian":
-        return sample(grid, pad(q), offsets, depart, order)
     clamp = scheme == "maccormack"
-    out = sample(grid, pad(q), offsets, depart, order, with_bounds=clamp)
-    fwd = out[0] if clamp else out
-    back = sample(grid, pad(fwd), offsets, backtrace(points, velocity, -dt), order)
+    if order == 1:
+        vel = velocity_on_layout(u_flux, grid, bcs, axis)
+        out = sample_displaced(pad(q), trace_displacement(vel, grid, dt), with_bounds=clamp)
+        if scheme == "semi_lagrangian":
+            return out
+        fwd = out[0] if clamp else out
+        back = sample_displaced(pad(fwd), trace_displacement(vel, grid, -dt))
+    else:
+        offsets = grid.offsets(axis)
+        points = grid.cell_centres(q.dtype) if axis is None else grid.face_centres(axis, q.dtype)
+        velocity = velocity_sampler(grid, bcs, u_flux)
+        out = sample(grid, pad(q), offsets, backtrace(points, velocity, dt), order, with_bounds=clamp)
+        if scheme == "semi_lagrangian":
+            return out
+        fwd = out[0] if clamp else out
+        back = sample(grid, pad(fwd), offsets, backtrace(points, velocity, -dt), order)
     corrected = fwd + 0.5 * (q - back)
     return jnp.clip(corrected, out[1], out[2]) if clamp else corrected
 
 
-def advect_cells(S, grid: Grid, bcs: Boundaries, velocity, dt, scheme="maccormack", order=1, name=""):
-    """Advect a cell-centred scalar ``S`` named ``name`` by ``velocity`` over ``dt`` (time)."""
+def advect_cells(S, grid: Grid, bcs: Boundaries, u_flux, dt, scheme="maccormack", order=1, name=""):
+    """Advect a cell-centred scalar ``S`` named ``name`` through the MAC velocity ``u_flux``
+    (length/time) over ``dt`` (time)."""
     pad = lambda v: pad_cells(v, grid, bcs, name)  # noqa: E731
-    return _advect(grid, S, pad, grid.offsets(None), grid.cell_centres(S.dtype), velocity, dt, scheme, order)
+    return _advect(grid, S, pad, None, u_flux, bcs, dt, scheme, order)
 
 
-def advect_faces(u, grid: Grid, bcs: Boundaries, velocity, dt, scheme="maccormack", order=1):
-    """Advect each component of the MAC velocity ``u`` by ``velocity`` over ``dt`` (self-advection
-    when ``velocity`` samples ``u``)."""
+def advect_faces(u, grid: Grid, bcs: Boundaries, u_flux, dt, scheme="maccormack", order=1):
+    """Advect each component of the MAC velocity ``u`` through ``u_flux`` over ``dt`` (time);
+    self-advection when ``u_flux`` is ``u`` (or its blend with the solids' velocity)."""
     out = []
     for a, ua in enumerate(u):
         pad = lambda v, a=a: pad_face(v, a, grid, bcs)  # noqa: E731
-        points = grid.face_centres(a, ua.dtype)
-        out.append(_advect(grid, ua, pad, grid.offsets(a), points, velocity, dt, scheme, order))
+        out.append(_advect(grid, ua, pad, a, u_flux, bcs, dt, scheme, order))
     return tuple(out)

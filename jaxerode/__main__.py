@@ -1,0 +1,7 @@
+"""``python -m jaxerode``: the ``jaxerode`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,111 @@
+"""The ``jaxerode`` command: run, list and check scenes.
+
+    jaxerode run [SCENE] --out DIR [--frames N] [--resume] [--quiet]
+    jaxerode scenes
+    jaxerode check SCENE
+
+SCENE is a ``.toml`` file or the name of a built-in scene (default ``plume``). Exit status: 0 on
+success, 2 for a bad scene or command line (one line on stderr, ``jaxerode: error: ...``), 1 when
+the simulation goes unstable (NaN or CFL), 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+PROG = "jaxerode"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid integer: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="Differentiable fluid and erosion simulation in JAX.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    r = sub.add_parser("run", help="simulate a scene and write its frames, previews and summary")
+    r.add_argument(
+        "scene",
+        nargs="?",
+        default="plume",
+        metavar="SCENE",
+        help="a .toml scene file or a built-in scene name (default: plume)",
+    )
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    r.add_argument(
+        "--frames",
+        type=_positive_int,
+        metavar="N",
+        help="simulate up to frame N instead of the scene's time.frames",
+    )
+    r.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
+    sub.add_parser("scenes", help="list the built-in scenes")
+    c = sub.add_parser("check", help="validate a scene and print a one-line summary")
+    c.add_argument("scene", metavar="SCENE", help="a .toml scene file or a built-in scene name")
+    return p
+
+
+def _fail(message: str, status: int) -> int:
+    # One line, whatever the message: a shell user or a log reader gets the cause, not a trace.
+    print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``jaxerode`` command; returns (and as a script exits with) the status."""
+    args = _parser().parse_args(argv)
+    # Imported here so that ``--help`` and argument errors answer without loading JAX.
+    from .scene import SceneError, builtin_scenes, load_scene
+    from .simulate import SimulationError, run
+
+    try:
+        if args.command == "scenes":
+            for name in builtin_scenes():
+                print(f"{name:12s} {load_scene(name).description}")
+            return 0
+        scene = load_scene(args.scene)
+        if args.command == "check":
+            print(scene.summary_line())
+            return 0
+
+        summary = run(scene, args.out, resume=args.resume, progress=not args.quiet, frames=args.frames)
+        if not args.quiet:
+            ms = summary["ms_per_step"]
+            rate = "-" if ms is None else f"{ms:.1f}"
+            print(
+                f"{scene.name}: {summary['frames']} frames, {summary['total_steps']} steps in "
+                f"{summary['wall_time_s']:.1f} s ({rate} ms/step) -> {args.out}",
+                file=sys.stderr,
+            )
+        return 0
+    except SceneError as e:
+        return _fail(e, 2)
+    except SimulationError as e:
+        return _fail(e, 1)
+    except FileNotFoundError as e:
+        return _fail(f"{e.filename}: {e.strerror}" if e.filename else e, 2)
+    except KeyboardInterrupt:
+        return _fail(
+            f"interrupted; continue with: {PROG} run {args.scene} --out {args.out} --resume"
+            if args.command == "run"
+            else "interrupted",
+            130,
+        )
+    except OSError as e:  # writing the outputs: a full disk, a read-only folder
+        return _fail(f"{e.filename}: {e.strerror}" if e.filename else e, 1)
+
+
+def _script() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    _script()

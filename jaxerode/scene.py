@@ -1,0 +1,894 @@
+"""Scene files: a TOML description of a simulation -> :class:`Scene` (Config, State, Params, run settings).
+
+The schema is a set of tables of :class:`Key` entries (``GRID``, ``TIME``, ``FLUID``, ...), one per TOML
+section. Reading a section checks every key against its table, so an unknown key, a wrong type, a
+value out of range or a vector of the wrong length is reported before any simulation work, as a
+:class:`SceneError` that names the file, the key path and the value::
+
+    plume.toml: grid.spacing = -0.1: must be positive
+
+A new capability adds a table (and a builder that turns the parsed table into Config/Params
+entries); the checking comes with it. The format is documented in ``docs/scenes.md``.
+
+Conventions: lengths in the scene's length unit (metres by default), times in seconds, y is up
+(gravity defaults to -9.81 along y), vectors have one entry per grid axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import importlib.resources
+import json
+import math
+import os
+import re
+import tomllib
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from . import boundary as bc
+from .fluid.advect import SCHEMES
+from .fluid.pressure import PressureConfig
+from .grid import Grid
+from .shapes import SHAPES, Obstacle
+from .world import Config, Params, ScalarField, State, make_params, make_state
+
+
+class SceneError(ValueError):
+    """A scene that cannot be read or is invalid; the message names the file, key path and value."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Schema machinery.
+
+_REQUIRED = object()
+
+
+@dataclasses.dataclass
+class _Ctx:
+    """What a parser needs beyond the value: the file name for messages, the grid dimension and
+    the field names once they are known."""
+
+    source: str
+    ndim: int | None = None
+    fields: tuple[str, ...] = ()
+
+    def fail(self, path: str, value: Any, message: str):
+        raise SceneError(f"{self.source}: {path} = {_fmt(value)}: {message}")
+
+    def fail_key(self, path: str, message: str):
+        raise SceneError(f"{self.source}: {path}: {message}")
+
+
+Parser = Callable[[Any, str, _Ctx], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    """One key of a section: how to parse it and its default (``_REQUIRED`` when it must be given;
+    ``None`` when it is optional without a fixed default)."""
+
+    parse: Parser
+    default: Any = None
+
+
+def _fmt(value: Any, limit: int = 60) -> str:
+    """A value as TOML would spell it, shortened for messages."""
+    if isinstance(value, bool):
+        s = "true" if value else "false"
+    elif isinstance(value, str):
+        s = json.dumps(value)
+    elif isinstance(value, float):
+        s = repr(value)  # nan, inf and -inf are spelled as in TOML too
+    elif isinstance(value, (list, tuple)):
+        s = "[" + ", ".join(_fmt(v, limit) for v in value) + "]"
+    elif isinstance(value, dict):
+        s = "{ " + ", ".join(f"{k} = {_fmt(v, limit)}" for k, v in value.items()) + " }"
+    else:
+        s = repr(value)
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _suggest(word: str, options) -> str:
+    options = list(options)
+    close = difflib.get_close_matches(word, options, n=3, cutoff=0.6)
+    # Abbreviations ("temp" for "temperature") score low on similarity but are the commonest slip.
+    close += [o for o in options if word and o.lower().startswith(word.lower()) and o not in close]
+    return f"; did you mean {' or '.join(repr(c) for c in close[:3])}?" if close else ""
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _typename(value: Any) -> str:
+    return {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a float",
+        str: "a string",
+        list: "an array",
+        dict: "a table",
+    }.get(type(value), type(value).__name__)
+
+
+def number(*, low=None, high=None, low_open=False, high_open=False, finite=True) -> Parser:
+    """A float (ints accepted, booleans rejected) in the given range."""
+
+    def parse(v, path, ctx):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            ctx.fail(path, v, f"must be a number, got {_typename(v)}")
+        v = float(v)
+        if finite and not math.isfinite(v):
+            ctx.fail(path, v, "must be finite")
+        if low is not None and (v <= low if low_open else v < low):
+            ctx.fail(
+                path,
+                v,
+                "must be positive"
+                if (low == 0 and low_open)
+                else f"must be {'>' if low_open else '>='} {low:g}",
+            )
+        if high is not None and (v >= high if high_open else v > high):
+            ctx.fail(path, v, f"must be {'<' if high_open else '<='} {high:g}")
+        return v
+
+    return parse
+
+
+POSITIVE = number(low=0.0, low_open=True)
+NONNEGATIVE = number(low=0.0)
+ANY_NUMBER = number()
+
+
+def integer(*, low=None) -> Parser:
+    """An integer (floats and booleans rejected), at least ``low``."""
+
+    def parse(v, path, ctx):
+        if isinstance(v, bool) or not isinstance(v, int):
+            ctx.fail(path, v, f"must be an integer, got {_typename(v)}")
+        if low is not None and v < low:
+            ctx.fail(path, v, f"must be >= {low}")
+        return v
+
+    return parse
+
+
+def boolean() -> Parser:
+    def parse(v, path, ctx):
+        if not isinstance(v, bool):
+            ctx.fail(path, v, f"must be true or false, got {_typename(v)}")
+        return v
+
+    return parse
+
+
+def string(choices=None) -> Parser:
+    """A string, one of ``choices`` when given (a callable ``ctx -> choices`` for the field names)."""
+
+    def parse(v, path, ctx):
+        if not isinstance(v, str):
+            ctx.fail(path, v, f"must be a string, got {_typename(v)}")
+        opts = choices(ctx) if callable(choices) else choices
+        if opts is not None and v not in opts:
+            ctx.fail(path, v, f"must be one of {', '.join(json.dumps(o) for o in opts)}{_suggest(v, opts)}")
+        return v
+
+    return parse
+
+
+def vector(elem: Parser, length: int | str | None = "ndim") -> Parser:
+    """An array of ``elem``; ``length="ndim"`` needs one entry per grid axis."""
+
+    def parse(v, path, ctx):
+        if not isinstance(v, list):
+            ctx.fail(path, v, f"must be an array, got {_typename(v)}")
+        n = ctx.ndim if length == "ndim" else length
+        if n is not None and len(v) != n:
+            what = f"one per axis of the {n}D grid" if length == "ndim" else f"{n} entries"
+            ctx.fail(path, v, f"must have {n} entries ({what}), got {len(v)}")
+        return tuple(elem(x, f"{path}[{i}]", ctx) for i, x in enumerate(v))
+
+    return parse
+
+
+def scalar_or_vector(elem: Parser) -> Parser:
+    """A number for every axis alike, or one per axis."""
+    vec = vector(elem)
+
+    def parse(v, path, ctx):
+        if isinstance(v, list):
+            return vec(v, path, ctx)
+        return (elem(v, path, ctx),) * ctx.ndim
+
+    return parse
+
+
+def mapping(value: Parser) -> Parser:
+    """A table with free-form keys (e.g. field names), every value parsed by ``value``."""
+
+    def parse(v, path, ctx):
+        if not isinstance(v, dict):
+            ctx.fail(path, v, f"must be a table, got {_typename(v)}")
+        return {k: value(x, _join(path, k), ctx) for k, x in v.items()}
+
+    return parse
+
+
+def table(spec: dict[str, Key]) -> Parser:
+    """A nested table checked against ``spec``."""
+
+    def parse(v, path, ctx):
+        return read_table(v, spec, path, ctx)
+
+    return parse
+
+
+def tables(spec: dict[str, Key]) -> Parser:
+    """An array of tables (``[[name]]``), each checked against ``spec``."""
+
+    def parse(v, path, ctx):
+        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+            name = path.rsplit(".", 1)[-1]
+            ctx.fail(path, v, f"must be an array of tables ([[{name}]]), got {_typename(v)}")
+        return [read_table(x, spec, f"{path}[{i}]", ctx) for i, x in enumerate(v)]
+
+    return parse
+
+
+def read_table(raw: Any, spec: dict[str, Key], path: str, ctx: _Ctx) -> dict[str, Any]:
+    """Check ``raw`` against ``spec``: unknown keys (with close names suggested), required keys,
+    each value's type and range. Returns every key of ``spec``, defaults filled in."""
+    if not isinstance(raw, dict):
+        ctx.fail(path, raw, f"must be a table, got {_typename(raw)}")
+    for k, v in raw.items():
+        if k not in spec:
+            ctx.fail(_join(path, k), v, f"unknown key{_suggest(k, spec)} (known: {', '.join(spec)})")
+    out = {}
+    for k, key in spec.items():
+        if k in raw:
+            out[k] = key.parse(raw[k], _join(path, k), ctx)
+        elif key.default is _REQUIRED:
+            ctx.fail_key(_join(path, k), "missing (required)")
+        else:
+            out[k] = key.default
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The schema, one table per section.
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+# Names the output files and the NaN report use for themselves.
+RESERVED_NAMES = (
+    "velocity",
+    "pressure",
+    "speed",
+    "vorticity",
+    "t",
+    "step",
+    "frame",
+    "dt",
+    "u_x",
+    "u_y",
+    "u_z",
+    "face_x",
+    "face_y",
+    "face_z",
+    "none",
+)
+SCHEMES_BY_NAME = {"backward_euler": 1.0, "crank_nicolson": 0.5}
+INTERPOLATION = {"linear": 1, "cubic": 3}
+COLORMAPS = ("inferno", "viridis", "gray", "coolwarm")
+
+
+def _field_name(v, path, ctx):
+    v = string()(v, path, ctx)
+    if not _NAME.match(v):
+        ctx.fail(path, v, "must be an identifier (letters, digits, _; not starting with a digit)")
+    if v in RESERVED_NAMES:
+        ctx.fail(path, v, f"is reserved (reserved names: {', '.join(RESERVED_NAMES)})")
+    return v
+
+
+def _known_field(v, path, ctx):
+    """The name of one of the scene's [[fields]]."""
+    if not ctx.fields:
+        ctx.fail(path, v, "unknown field: the scene has no [[fields]]")
+    return string(lambda c: c.fields)(v, path, ctx)
+
+
+SCENE = {
+    "name": Key(string()),
+    "description": Key(string(), ""),
+}
+
+GRID = {
+    "shape": Key(vector(integer(low=2), length=None), _REQUIRED),
+    "size": Key(vector(POSITIVE)),
+    "spacing": Key(scalar_or_vector(POSITIVE)),
+    "origin": Key(vector(ANY_NUMBER)),
+}
+
+TIME = {
+    "frames": Key(integer(low=1), _REQUIRED),
+    "frame_dt": Key(POSITIVE, _REQUIRED),
+    "dt": Key(POSITIVE),
+    "cfl": Key(number(low=0.0, high=1.0, low_open=True), 0.9),
+    "max_cfl": Key(POSITIVE, 4.0),
+    "max_substeps": Key(integer(low=1), 1000),
+}
+
+PRESSURE = {
+    "rtol": Key(number(low=0.0, high=1.0, low_open=True, high_open=True), 1e-5),
+    "max_iterations": Key(integer(low=1), 500),
+    "preconditioner": Key(string(("multigrid", "jacobi", "none")), "multigrid"),
+    "smoothing": Key(integer(low=1), 2),
+}
+
+FLUID = {
+    "advection": Key(string(SCHEMES), "maccormack"),
+    "interpolation": Key(string(tuple(INTERPOLATION)), "linear"),
+    "viscosity": Key(NONNEGATIVE, 0.0),
+    "viscosity_scheme": Key(string(tuple(SCHEMES_BY_NAME)), "backward_euler"),
+    "diffusion_scheme": Key(string(tuple(SCHEMES_BY_NAME)), "backward_euler"),
+    "diffusion_rtol": Key(number(low=0.0, high=1.0, low_open=True, high_open=True), 1e-6),
+    "density": Key(POSITIVE, 1.0),
+    "gravity": Key(vector(ANY_NUMBER)),
+    "pressure_predictor": Key(boolean(), True),
+    "initial_velocity": Key(vector(ANY_NUMBER)),
+    "pressure": Key(table(PRESSURE), {}),
+}
+
+SIDE = {
+    "kind": Key(string(bc.KINDS), "wall"),
+    "velocity": Key(vector(ANY_NUMBER)),
+    "slip": Key(boolean(), False),
+    "speed": Key(NONNEGATIVE, 0.0),
+    "profile": Key(string(bc.PROFILES), "uniform"),
+    "values": Key(mapping(ANY_NUMBER), {}),
+}
+# Keys of a side that only one kind uses; giving them to another kind is a mistake worth reporting.
+SIDE_ONLY = {"velocity": "wall", "slip": "wall", "speed": "inflow", "profile": "inflow", "values": "inflow"}
+SIDE_NAMES = tuple(f"{ax}_{where}" for ax in "xyz" for where in ("lower", "upper"))
+
+BUOYANCY = {
+    "density_field": Key(_known_field),
+    "temperature_field": Key(_known_field),
+    "alpha": Key(ANY_NUMBER),
+    "beta": Key(ANY_NUMBER),
+    "ambient_temperature": Key(ANY_NUMBER),
+}
+
+_GEOMETRY = {
+    "shape": Key(string(SHAPES), _REQUIRED),
+    "centre": Key(vector(ANY_NUMBER), _REQUIRED),
+    "radius": Key(POSITIVE),
+    "half_size": Key(vector(POSITIVE)),
+    "half_height": Key(POSITIVE),
+}
+INITIAL_REGION = {**_GEOMETRY, "value": Key(ANY_NUMBER, _REQUIRED)}
+SOURCE_REGION = {**_GEOMETRY, "rate": Key(ANY_NUMBER, _REQUIRED)}
+
+
+def _initial(v, path, ctx):
+    if isinstance(v, list) and all(isinstance(x, dict) for x in v):
+        return tables(INITIAL_REGION)(v, path, ctx)
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return ANY_NUMBER(v, path, ctx)
+    ctx.fail(path, v, f"must be a number or an array of regions ([[fields.initial]]), got {_typename(v)}")
+
+
+FIELD = {
+    "name": Key(_field_name, _REQUIRED),
+    "kappa": Key(NONNEGATIVE, 0.0),
+    "diffuse": Key(boolean()),
+    "advect": Key(boolean(), True),
+    "initial": Key(_initial, 0.0),
+    "sources": Key(tables(SOURCE_REGION), []),
+}
+
+OBSTACLE = {
+    **_GEOMETRY,
+    "velocity": Key(vector(ANY_NUMBER)),
+    "angular_velocity": Key(lambda v, p, c: (ANY_NUMBER if c.ndim == 2 else vector(ANY_NUMBER))(v, p, c)),
+}
+
+OUTPUT = {
+    "preview": Key(string()),
+    "every": Key(integer(low=1), 1),
+    "fields": Key(vector(string(), length=None)),
+    "preview_range": Key(vector(ANY_NUMBER, length=2)),
+    "colormap": Key(string(COLORMAPS)),
+    "preview_scale": Key(integer(low=1)),
+    "projection": Key(string(("max", "mid")), "max"),
+}
+
+# The sections in the order they are read: the grid fixes the dimension every vector is checked
+# against, and the fields come before the sections that refer to them by name.
+TOP = {
+    "scene": Key(table(SCENE), {}),
+    "grid": Key(table(GRID), _REQUIRED),
+    "fields": Key(tables(FIELD), []),
+    "time": Key(table(TIME), _REQUIRED),
+    "fluid": Key(table(FLUID), {}),
+    "boundaries": Key(lambda v, p, c: _boundaries(v, c), {}),  # its keys depend on the dimension
+    "buoyancy": Key(table(BUOYANCY), {}),
+    "obstacles": Key(tables(OBSTACLE), []),
+    "output": Key(table(OUTPUT), {}),
+}
+
+SECTIONS = {
+    "scene": SCENE,
+    "grid": GRID,
+    "time": TIME,
+    "fluid": FLUID,
+    "fluid.pressure": PRESSURE,
+    "boundaries.<side>": SIDE,
+    "buoyancy": BUOYANCY,
+    "fields": FIELD,
+    "fields.initial": INITIAL_REGION,
+    "fields.sources": SOURCE_REGION,
+    "obstacles": OBSTACLE,
+    "output": OUTPUT,
+}
+
+
+def schema_keys() -> dict[str, tuple[str, ...]]:
+    """Every section of the scene format and its keys (the docs and tests check against this)."""
+    return {name: tuple(spec) for name, spec in SECTIONS.items()} | {"boundaries": SIDE_NAMES}
+
+
+# ---------------------------------------------------------------------------------------------
+# The parsed scene.
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """What ``jaxerode.simulate.run`` writes.
+
+    Attributes:
+        preview: the field drawn in the PNG previews (a scalar name, ``pressure``, ``speed`` or,
+            in 2D, ``vorticity``), or None for none.
+        every: frames between outputs (frame files and previews; the last frame is always written).
+        fields: what goes in the frame files: scalar names, ``pressure``, ``velocity``.
+        preview_range: fixed (low, high) of the colour map, or None for each frame's own range.
+        colormap: ``inferno``, ``viridis``, ``gray`` or ``coolwarm``.
+        preview_scale: pixels per cell of the preview.
+        projection: 3D previews: ``max`` (maximum along z) or ``mid`` (the middle z slice).
+    """
+
+    preview: str | None
+    every: int
+    fields: tuple[str, ...]
+    preview_range: tuple[float, float] | None
+    colormap: str
+    preview_scale: int
+    projection: str
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    """A parsed, validated scene: everything ``jaxerode.simulate.run`` needs.
+
+    Attributes:
+        name, description: from ``[scene]`` (the name defaults to the file's stem).
+        source: where the scene came from (a path, or ``<string>``).
+        config, state, params: the simulation (``state`` is the initial state, time 0).
+        frames: output frames to simulate. frame_dt: simulated time per frame (s).
+        dt: a fixed time step (s) that divides ``frame_dt``, or None to choose it per frame.
+        max_cfl: the step CFL number above which a run stops as unstable.
+        max_substeps: the most steps one frame may take before a run stops as unstable.
+        output: the output settings.
+        fingerprint: hash of the parts of the scene a checkpoint depends on (not time.frames,
+            [output], [scene]); ``resume`` refuses a checkpoint of a different scene.
+    """
+
+    name: str
+    description: str
+    source: str
+    config: Config
+    state: State
+    params: Params
+    frames: int
+    frame_dt: float
+    dt: float | None
+    max_cfl: float
+    max_substeps: int
+    output: Output
+    fingerprint: str
+
+    @property
+    def cfl(self) -> float:
+        return self.config.cfl
+
+    def summary_line(self) -> str:
+        """One line describing the scene (for ``jaxerode check``)."""
+        g = self.config.grid
+        shape = "x".join(str(n) for n in g.shape)
+        h = ", ".join(f"{s:g}" for s in dict.fromkeys(g.spacing))
+        fields = ", ".join(self.config.scalar_names) or "none"
+        step = f"dt {self.dt:g} s" if self.dt else f"adaptive dt (cfl {self.cfl:g})"
+        n_ob = len(self.config.obstacles)
+        return (
+            f"{self.name}: {g.ndim}D {shape} cells (spacing {h}), fields: {fields}, "
+            f"{n_ob} obstacle{'s' if n_ob != 1 else ''}, {self.frames} frames x {self.frame_dt:g} s = "
+            f"{self.frames * self.frame_dt:g} s, {step}"
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading.
+
+
+def builtin_scenes() -> list[str]:
+    """Names of the scenes shipped with jaxerode (``jaxerode/scenes/*.toml``)."""
+    root = importlib.resources.files("jaxerode") / "scenes"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scene(path_or_name: str | os.PathLike) -> Scene:
+    """Read a scene from a ``.toml`` file, or a built-in scene by name (see :func:`builtin_scenes`).
+
+    Raises :class:`SceneError` (one line, naming file, key and value) for a missing file, invalid
+    TOML or an invalid scene.
+    """
+    text_path = os.fspath(path_or_name)
+    if os.path.isfile(text_path):
+        source = text_path
+        with open(text_path, "rb") as f:
+            data = f.read()
+    elif not text_path.endswith(".toml") and os.sep not in text_path and text_path in builtin_scenes():
+        source = f"{text_path}.toml"
+        data = (importlib.resources.files("jaxerode") / "scenes" / source).read_bytes()
+    else:
+        names = ", ".join(builtin_scenes())
+        raise SceneError(f"{text_path}: no such scene file or built-in scene (built-ins: {names})")
+    try:
+        raw = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{source}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{source}: invalid TOML: {e}") from None
+    return parse_scene(raw, source=source)
+
+
+def parse_scene(raw: dict, source: str = "<string>") -> Scene:
+    """Validate a scene given as a dict (parsed TOML) and build its Config, State and Params.
+
+    ``source`` names the scene in error messages. Raises :class:`SceneError`.
+    """
+    ctx = _Ctx(source)
+    if not isinstance(raw, dict):
+        raise SceneError(f"{source}: a scene must be a table of sections, got {_typename(raw)}")
+    for k, v in raw.items():
+        if k not in TOP:
+            ctx.fail(k, v, f"unknown section{_suggest(k, TOP)} (known: {', '.join(TOP)})")
+    # The grid's shape first: it fixes the dimension every vector is checked against.
+    raw_grid = raw.get("grid")
+    if raw_grid is None:
+        ctx.fail_key("grid", "missing (required)")
+    if not isinstance(raw_grid, dict):
+        ctx.fail("grid", raw_grid, f"must be a table, got {_typename(raw_grid)}")
+    if "shape" not in raw_grid:
+        ctx.fail_key("grid.shape", "missing (required)")
+    shape = GRID["shape"].parse(raw_grid["shape"], "grid.shape", ctx)
+    if len(shape) not in (2, 3):
+        ctx.fail("grid.shape", list(shape), f"must have 2 or 3 entries (a 2D or 3D grid), got {len(shape)}")
+    ctx.ndim = len(shape)
+
+    top = {}
+    for k, key in TOP.items():
+        if k not in raw and key.default is _REQUIRED:
+            ctx.fail_key(k, "missing (required)")
+        top[k] = key.parse(raw.get(k, key.default), k, ctx)
+        if k == "fields":
+            names = [f["name"] for f in top[k]]
+            for i, name in enumerate(names):
+                if name in names[:i]:
+                    first = names.index(name)
+                    ctx.fail(f"fields[{i}].name", name, f"duplicate field name (also fields[{first}])")
+            ctx.fields = tuple(names)
+    fields, grid_t = top["fields"], top["grid"]
+
+    sides = top["boundaries"]
+    periodic = tuple(sides[a][0].kind == "periodic" for a in range(ctx.ndim))
+    grid = _grid(grid_t, shape, periodic, ctx)
+    time = top["time"]
+    fluid = top["fluid"]
+    buoy = _buoyancy(top["buoyancy"], ctx)
+    scalars = []
+    for i, f in enumerate(fields):
+        diffuse = f["diffuse"] if f["diffuse"] is not None else f["kappa"] > 0
+        if not diffuse and f["kappa"] > 0:
+            ctx.fail(f"fields[{i}].kappa", f["kappa"], "is positive but diffuse = false")
+        scalars.append(ScalarField(f["name"], diffuse=diffuse, advect=f["advect"]))
+    obstacles = tuple(_obstacle(ob, f"obstacles[{i}]", ctx) for i, ob in enumerate(top["obstacles"]))
+    output = _output(top["output"], grid, names, ctx)
+
+    if time["max_cfl"] < time["cfl"]:
+        ctx.fail("time.max_cfl", time["max_cfl"], f"must be >= time.cfl = {time['cfl']:g}")
+    pressure = PressureConfig(**fluid["pressure"])
+    nu = fluid["viscosity"]
+    try:
+        config = Config(
+            grid,
+            boundaries=sides,
+            scalars=tuple(scalars),
+            obstacles=obstacles,
+            advection=fluid["advection"],
+            interpolation=INTERPOLATION[fluid["interpolation"]],
+            viscosity=nu > 0,
+            viscosity_theta=SCHEMES_BY_NAME[fluid["viscosity_scheme"]],
+            diffusion_theta=SCHEMES_BY_NAME[fluid["diffusion_scheme"]],
+            pressure=pressure,
+            diffusion_rtol=fluid["diffusion_rtol"],
+            cfl=time["cfl"],
+            pressure_predictor=fluid["pressure_predictor"],
+            buoyancy_density=buoy["density_field"],
+            buoyancy_temperature=buoy["temperature_field"],
+        )
+    except ValueError as e:  # the checks above should catch everything first; never show a traceback
+        raise SceneError(f"{source}: {e}") from None
+
+    gravity = fluid["gravity"]
+    if gravity is None:
+        gravity = (0.0, -9.81) + (0.0,) * (ctx.ndim - 2)
+    params = make_params(
+        config,
+        gravity=gravity,
+        buoyancy_density=buoy["alpha"],
+        buoyancy_temperature=buoy["beta"],
+        ambient_temperature=buoy["ambient_temperature"],
+        viscosity=nu,
+        density=fluid["density"],
+        kappa={f["name"]: f["kappa"] for f in fields},
+        sources={f["name"]: _sources(f, f"fields[{i}]", grid, ctx) for i, f in enumerate(fields)},
+    )
+    u0 = None
+    if fluid["initial_velocity"] is not None:
+        u0 = tuple(np.full(grid.face_shape(a), v) for a, v in enumerate(fluid["initial_velocity"]))
+    state = make_state(
+        config,
+        u=u0,
+        scalars={f["name"]: _initial_field(f, f"fields[{i}]", grid, ctx) for i, f in enumerate(fields)},
+    )
+
+    dt = time["dt"]
+    if dt is not None:
+        check_fixed_dt(source, dt, time["frame_dt"], config, state)
+
+    name = top["scene"]["name"]
+    if name is None:
+        name = os.path.basename(source).removesuffix(".toml")
+    return Scene(
+        name=name,
+        description=top["scene"]["description"],
+        source=source,
+        config=config,
+        state=state,
+        params=params,
+        frames=time["frames"],
+        frame_dt=time["frame_dt"],
+        dt=dt,
+        max_cfl=time["max_cfl"],
+        max_substeps=time["max_substeps"],
+        output=output,
+        fingerprint=_fingerprint(raw),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Section builders.
+
+
+def _grid(t, shape, periodic, ctx) -> Grid:
+    if t["size"] is not None and t["spacing"] is not None:
+        ctx.fail("grid.spacing", list(t["spacing"]), "give either grid.size or grid.spacing, not both")
+    if t["size"] is not None:
+        spacing = tuple(s / n for s, n in zip(t["size"], shape))
+    elif t["spacing"] is not None:
+        spacing = t["spacing"]
+    else:
+        ctx.fail_key("grid", "needs grid.size (the domain extent) or grid.spacing (the cell size)")
+    return Grid(shape, spacing, t["origin"], periodic)
+
+
+def _boundaries(raw, ctx) -> bc.Boundaries:
+    nd = ctx.ndim
+    allowed = SIDE_NAMES[: 2 * nd]
+    if not isinstance(raw, dict):
+        ctx.fail("boundaries", raw, f"must be a table, got {_typename(raw)}")
+    for k, v in raw.items():
+        if k not in allowed:
+            extra = " (the grid is 2D)" if k in SIDE_NAMES else ""
+            known = ", ".join(allowed)
+            ctx.fail(f"boundaries.{k}", v, f"unknown key{extra}{_suggest(k, allowed)} (known: {known})")
+    sides = []
+    for a in range(nd):
+        pair = []
+        for where in ("lower", "upper"):
+            key = f"{'xyz'[a]}_{where}"
+            path = f"boundaries.{key}"
+            v = raw.get(key, {})
+            if isinstance(v, str):  # shorthand: x_lower = "open"
+                v = {"kind": v}
+                t = read_table(v, SIDE, path, ctx)
+                path_kind = path
+            else:
+                t = read_table(v, SIDE, path, ctx)
+                path_kind = f"{path}.kind"
+            kind = t["kind"]
+            for k, owner in SIDE_ONLY.items():
+                if k in v and kind != owner:
+                    ctx.fail(f"{path}.{k}", v[k], f'only applies to kind = "{owner}" (this side is "{kind}")')
+            if t["velocity"] is not None and t["velocity"][a] != 0.0:
+                ctx.fail(
+                    f"{path}.velocity",
+                    list(t["velocity"]),
+                    f"a wall moves tangentially: its {'xyz'[a]} component must be 0",
+                )
+            for name, value in t["values"].items():
+                if name not in ctx.fields:
+                    ctx.fail(
+                        f"{path}.values.{name}",
+                        value,
+                        f"unknown field{_suggest(name, ctx.fields)} "
+                        f"(fields: {', '.join(ctx.fields) or 'none'})",
+                    )
+            pair.append((path_kind, kind, _side(t)))
+        (p_lo, k_lo, lo), (p_hi, k_hi, hi) = pair
+        if (k_lo == "periodic") != (k_hi == "periodic"):
+            bad_path, bad_kind = (p_lo, k_lo) if k_lo != "periodic" else (p_hi, k_hi)
+            ctx.fail(
+                bad_path, bad_kind, f'the other side of axis {"xyz"[a]} is "periodic"; both sides must be'
+            )
+        sides.append((lo, hi))
+    return tuple(sides)
+
+
+def _side(t) -> bc.Side:
+    return bc.Side(
+        kind=t["kind"],
+        velocity=t["velocity"],
+        slip=t["slip"],
+        speed=t["speed"],
+        profile=t["profile"],
+        values=tuple(t["values"].items()),
+    )
+
+
+def _buoyancy(t, ctx):
+    for field, coeff in (("density_field", "alpha"), ("temperature_field", "beta")):
+        if t[coeff] is not None and t[field] is None:
+            ctx.fail(f"buoyancy.{coeff}", t[coeff], f"needs buoyancy.{field}")
+    t = dict(t)
+    t["alpha"] = 1.0 if t["alpha"] is None else t["alpha"]
+    t["beta"] = 1.0 if t["beta"] is None else t["beta"]
+    if t["ambient_temperature"] is not None and t["temperature_field"] is None:
+        ctx.fail("buoyancy.ambient_temperature", t["ambient_temperature"], "needs buoyancy.temperature_field")
+    t["ambient_temperature"] = t["ambient_temperature"] or 0.0
+    return t
+
+
+def _geometry(t, path, ctx) -> Obstacle:
+    """The shape of an obstacle or a region, as an :class:`Obstacle` at rest (its signed distance)."""
+    shape = t["shape"]
+    if shape == "cylinder" and ctx.ndim != 3:
+        ctx.fail(f"{path}.shape", shape, 'needs a 3D grid (use "sphere" for a disc in 2D)')
+    needs = {"sphere": ("radius",), "box": ("half_size",), "cylinder": ("radius", "half_height")}[shape]
+    for k in ("radius", "half_size", "half_height"):
+        if k in needs and t[k] is None:
+            ctx.fail_key(f"{path}.{k}", f"missing (a {shape} needs {' and '.join(needs)})")
+        if k not in needs and t[k] is not None:
+            v = list(t[k]) if isinstance(t[k], tuple) else t[k]
+            ctx.fail(
+                f"{path}.{k}", v, f'does not apply to shape = "{shape}" (it takes {" and ".join(needs)})'
+            )
+    size = {
+        "sphere": lambda: (t["radius"],),
+        "box": lambda: t["half_size"],
+        "cylinder": lambda: (t["radius"], t["half_height"]),
+    }[shape]()
+    return Obstacle(shape, t["centre"], size)
+
+
+def _obstacle(t, path, ctx) -> Obstacle:
+    geo = _geometry(t, path, ctx)
+    w = t["angular_velocity"]
+    return Obstacle(
+        geo.shape, geo.centre, geo.size, velocity=t["velocity"], angular_velocity=0.0 if w is None else w
+    )
+
+
+def _region_weight(t, path, grid: Grid, ctx) -> np.ndarray:
+    """Cell weights in [0, 1] of a region, a linear ramp one cell wide across its surface (so a
+    region's total does not jump as it moves by less than a cell)."""
+    geo = _geometry(t, path, ctx)
+    phi = np.asarray(geo.signed_distance(grid.cell_centres(), 0.0))
+    w = np.clip(0.5 - phi / grid.min_spacing, 0.0, 1.0)
+    if not np.any(w > 0):
+        ctx.fail(f"{path}.centre", list(t["centre"]), "the region covers no cell of the grid")
+    return w
+
+
+def _initial_field(f, path, grid, ctx):
+    init = f["initial"]
+    if isinstance(init, float):
+        return init
+    out = np.zeros(grid.shape)
+    for j, region in enumerate(init):
+        w = _region_weight(region, f"{path}.initial[{j}]", grid, ctx)
+        out = (1.0 - w) * out + w * region["value"]  # later regions paint over earlier ones
+    return out
+
+
+def _sources(f, path, grid, ctx):
+    out = np.zeros(grid.shape)
+    for j, region in enumerate(f["sources"]):
+        out = out + region["rate"] * _region_weight(region, f"{path}.sources[{j}]", grid, ctx)
+    return out
+
+
+def _output(t, grid: Grid, names, ctx) -> Output:
+    previews = list(names) + ["pressure", "speed"] + (["vorticity"] if grid.ndim == 2 else []) + ["none"]
+    preview = t["preview"]
+    if preview is None:
+        preview = names[0] if names else "speed"
+    else:
+        preview = string(previews)(preview, "output.preview", ctx)
+        preview = None if preview == "none" else preview
+    allowed = list(names) + ["pressure", "velocity"]
+    fields = t["fields"]
+    if fields is None:
+        fields = tuple(allowed)
+    for i, name in enumerate(fields):
+        string(allowed)(name, f"output.fields[{i}]", ctx)
+    rng = t["preview_range"]
+    if rng is not None and not rng[0] < rng[1]:
+        ctx.fail("output.preview_range", list(rng), "needs low < high")
+    cmap = t["colormap"] or ("coolwarm" if preview in ("pressure", "vorticity") else "inferno")
+    scale = t["preview_scale"] or max(1, 512 // max(grid.shape[:2]))
+    return Output(preview, t["every"], tuple(dict.fromkeys(fields)), rng, cmap, scale, t["projection"])
+
+
+def check_fixed_dt(source: str, dt: float, frame_dt: float, config: Config, state: State) -> None:
+    """Raise :class:`SceneError` (naming ``time.dt``) unless the fixed step ``dt`` (s) divides
+    ``frame_dt`` (s) and meets ``dt * speed / min_spacing <= cfl`` for the speeds known in ``state``
+    and the scene (velocity, inflows, moving walls, obstacles)."""
+    from .simulate import speed_bound  # the outer loop owns the speed estimate
+
+    ctx = _Ctx(source)
+
+    n = round(frame_dt / dt)
+    if n < 1 or abs(n * dt - frame_dt) > 1e-6 * frame_dt:
+        ctx.fail(
+            "time.dt",
+            dt,
+            f"must divide time.frame_dt = {frame_dt:g} a whole number of times "
+            f"(frame_dt / dt = {frame_dt / dt:.6g})",
+        )
+    speed = speed_bound(config, state)
+    h = config.grid.min_spacing
+    c = dt * speed / h
+    if c > config.cfl:
+        ctx.fail(
+            "time.dt",
+            dt,
+            f"CFL number dt * {speed:g} (max speed) / {h:g} (min spacing) = {c:.3g} "
+            f"exceeds time.cfl = {config.cfl:g}",
+        )
+
+
+def _fingerprint(raw: dict) -> str:
+    """Hash of what a checkpoint depends on: everything but the run length, outputs and name."""
+    keep = {k: v for k, v in raw.items() if k not in ("output", "scene")}
+    if isinstance(keep.get("time"), dict):
+        free = ("frames", "max_cfl", "max_substeps")
+        keep["time"] = {k: v for k, v in keep["time"].items() if k not in free}
+    text = json.dumps(keep, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

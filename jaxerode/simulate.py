@@ -1,0 +1,557 @@
+"""The outer loop of a scene: frames, adaptive substeps, outputs and checkpoints.
+
+Plain Python around one jitted function; nothing here is differentiated (use ``jaxerode.rollout``
+for that). Per output frame of ``frame_dt`` seconds the loop picks the number of substeps from the
+fastest speed in the scene, ``n = max(1, ceil(frame_dt * speed / (cfl * min_dx)))``, and takes them
+in a single call whose step count is a traced argument (``lax.fori_loop``), so a change of ``n``
+never recompiles. The on-disk formats are documented in ``docs/scenes.md``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import sys
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import world
+from .scene import Scene, SceneError, check_fixed_dt
+
+CHECKPOINT = "checkpoint.npz"
+SUMMARY = "summary.json"
+
+
+class SimulationError(RuntimeError):
+    """A run that went unstable: a NaN or infinity in a field, or a CFL number past the limit.
+
+    Attributes:
+        field: the field that failed (``velocity``, ``pressure`` or a scalar name).
+        step: the step at which it failed (counting from 0, like ``State.step`` before the step).
+    """
+
+    def __init__(self, message: str, field: str, step: int):
+        super().__init__(message)
+        self.field = field
+        self.step = step
+
+
+# ---------------------------------------------------------------------------------------------
+# Speeds and substeps.
+
+
+def _extent(ob) -> float:
+    """Distance from an obstacle's centre to its farthest surface point (length)."""
+    if ob.shape == "sphere":
+        return ob.size[0]
+    return math.hypot(*ob.size)
+
+
+def speed_bound(config: world.Config, state: world.State | None = None) -> float:
+    """The fastest speed in the scene (length/s): the inflow speeds, the moving walls, the
+    obstacles' rigid motion (``|v| + |omega| * (extent + dx)``, the faces near the surface that
+    take the solid's velocity) and, given a state, its largest velocity component."""
+    s = 0.0
+    for pair in config.boundaries:
+        for side in pair:
+            if side.kind == "inflow":
+                s = max(s, abs(side.speed))
+            elif side.kind == "wall" and side.velocity is not None:
+                s = max(s, math.hypot(*side.velocity))
+    h = config.grid.min_spacing
+    for ob in config.obstacles:
+        w = ob.angular_velocity
+        w = abs(w) if isinstance(w, float) else math.hypot(*w)
+        s = max(s, math.hypot(*ob.velocity) + w * (_extent(ob) + h))
+    if state is not None:
+        s = max(s, float(world.max_speed(state.u)))
+    return s
+
+
+def substeps(scene: Scene, speed: float) -> int:
+    """Steps for one frame so that ``dt * speed / min_dx <= cfl`` (``frame_dt / dt`` for a fixed dt)."""
+    if scene.dt is not None:
+        return round(scene.frame_dt / scene.dt)
+    h = scene.config.grid.min_spacing
+    return max(1, math.ceil(scene.frame_dt * speed / (scene.cfl * h)))
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _advance(state, params, n, limit, config):
+    """``n`` (traced) steps; also returns the largest step CFL number and the first step above ``limit``."""
+
+    def body(_, carry):
+        s, peak, first = carry
+        s = world.step(s, params, config)
+        first = jnp.where((first < 0) & (s.cfl > limit), s.step - 1, first)
+        return s, jnp.maximum(peak, s.cfl), first
+
+    init = (state, jnp.zeros((), state.cfl.dtype), jnp.asarray(-1, jnp.int32))
+    return jax.lax.fori_loop(0, n, body, init)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files.
+
+
+def _atomic(path: str, write) -> None:
+    """Call ``write(tmp_path)`` then move the result onto ``path``: a reader (or a resumed run after
+    a crash) sees the old file or the new one, never half of one."""
+    d, base = os.path.split(path)
+    ext = os.path.splitext(base)[1]
+    tmp = os.path.join(d, f".{base}.tmp{os.getpid()}{ext}")  # same suffix: writers pick the format by it
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _save_npz(path: str, arrays: dict, compress: bool) -> None:
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
+
+    _atomic(path, write)
+
+
+def _save_json(path: str, data: dict) -> None:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=1)
+            f.write("\n")
+
+    _atomic(path, write)
+
+
+def _leaf_name(path) -> str:
+    parts = []
+    for k in path:
+        if isinstance(k, jax.tree_util.GetAttrKey):
+            parts.append(k.name)
+        elif isinstance(k, jax.tree_util.SequenceKey):
+            parts.append(str(k.idx))
+        elif isinstance(k, jax.tree_util.DictKey):
+            parts.append(str(k.key))
+        else:
+            parts.append(str(k))
+    return ".".join(parts)
+
+
+def save_checkpoint(path: str, state: world.State, meta: dict) -> None:
+    """Write every leaf of ``state`` (named by its path: ``u.0``, ``scalars.smoke``, ``t``, ...) and
+    ``meta`` (JSON, under ``__meta__``) to ``path`` atomically."""
+    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(state))[0]
+    arrays = {_leaf_name(p): np.asarray(x) for p, x in leaves}
+    arrays["__meta__"] = np.asarray(json.dumps(meta))
+    _save_npz(path, arrays, compress=False)
+
+
+def load_checkpoint(path: str, template: world.State) -> tuple[world.State, dict]:
+    """Read a checkpoint into the structure, shapes and dtypes of ``template``; returns ``(state, meta)``.
+
+    Raises :class:`~jaxerode.scene.SceneError` when the file does not fit the template.
+    """
+    with np.load(path) as data:
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+        out = []
+        for p, ref in leaves:
+            name = _leaf_name(p)
+            if name not in data:
+                raise SceneError(f"{path}: checkpoint has no {name!r}; it was written by a different scene")
+            x = data[name]
+            if x.shape != ref.shape:
+                raise SceneError(
+                    f"{path}: checkpoint leaf {name!r} has shape {x.shape}, the scene needs {ref.shape}"
+                )
+            out.append(jnp.asarray(x, ref.dtype))
+        meta = json.loads(str(data["__meta__"])) if "__meta__" in data else {}
+    return jax.tree_util.tree_unflatten(treedef, out), meta
+
+
+def _cell_velocity(host: world.State, grid) -> list[np.ndarray]:
+    """MAC faces averaged to cell centres, one array per axis (length/s)."""
+    out = []
+    for a, ua in enumerate(host.u):
+        ua = np.asarray(ua)
+        if grid.periodic[a]:
+            out.append(0.5 * (ua + np.roll(ua, -1, axis=a)))
+        else:
+            n = ua.shape[a]
+            out.append(0.5 * (np.take(ua, range(1, n), axis=a) + np.take(ua, range(n - 1), axis=a)))
+    return out
+
+
+def frame_arrays(host: world.State, scene: Scene, frame: int) -> dict[str, np.ndarray]:
+    """The arrays of one frame file (see docs/scenes.md, "Frame files")."""
+    out = {"t": np.asarray(host.t), "step": np.asarray(host.step), "frame": np.asarray(frame)}
+    fields = scene.output.fields
+    for name in scene.config.scalar_names:
+        if name in fields:
+            out[name] = np.asarray(host.scalars[name])
+    if "pressure" in fields:
+        out["pressure"] = np.asarray(host.pressure)
+    if "velocity" in fields:
+        for a, uc in enumerate(_cell_velocity(host, scene.config.grid)):
+            out[f"u_{'xyz'[a]}"] = uc
+        for a, ua in enumerate(host.u):
+            out[f"face_{'xyz'[a]}"] = np.asarray(ua)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Previews.
+
+# Colour maps as evenly spaced control points (matplotlib's inferno and viridis at tenths, a
+# blue-white-red diverging map for signed fields); linear in between.
+_COLORMAPS = {
+    "inferno": [
+        "000004",
+        "160b39",
+        "420a68",
+        "6a176e",
+        "932667",
+        "bc3754",
+        "dd513a",
+        "f37819",
+        "fca50a",
+        "f6d746",
+        "fcffa4",
+    ],
+    "viridis": [
+        "440154",
+        "482878",
+        "3e4989",
+        "31688e",
+        "26828e",
+        "1f9e89",
+        "35b779",
+        "6ece58",
+        "b5de2b",
+        "fde725",
+    ],
+    "gray": ["000000", "ffffff"],
+    "coolwarm": ["3b4cc0", "7b9ff9", "c0d4f5", "dddddd", "f2cbb7", "ee8468", "b40426"],
+}
+_SOLID_GREY = np.array([128.0, 128.0, 128.0])
+
+
+def colormap(values: np.ndarray, name: str, low: float, high: float) -> np.ndarray:
+    """Map ``values`` linearly from [low, high] onto a colour map; returns uint8 RGB (``shape + (3,)``)."""
+    pts = np.array([[int(c[i : i + 2], 16) for i in (0, 2, 4)] for c in _COLORMAPS[name]], float)
+    s = np.clip((np.nan_to_num(values, nan=low) - low) / (high - low), 0.0, 1.0) * (len(pts) - 1)
+    i = np.minimum(np.floor(s).astype(int), len(pts) - 2)
+    f = (s - i)[..., None]
+    return ((1 - f) * pts[i] + f * pts[i + 1]).round().astype(np.uint8)
+
+
+def preview_field(host: world.State, scene: Scene) -> np.ndarray:
+    """The 2D array drawn in a preview, indexed ``[x, y]``: the field itself in 2D; in 3D its maximum
+    along z (``projection = "max"``) or its middle z slice (``"mid"``, and always for pressure)."""
+    name, g = scene.output.preview, scene.config.grid
+    if name == "pressure":
+        f = np.asarray(host.pressure)
+    elif name in ("speed", "vorticity"):
+        uc = _cell_velocity(host, g)
+        if name == "speed":
+            f = np.sqrt(sum(c * c for c in uc))
+        else:
+            f = np.gradient(uc[1], g.spacing[0], axis=0) - np.gradient(uc[0], g.spacing[1], axis=1)
+    else:
+        f = np.asarray(host.scalars[name])
+    return _flatten(f, scene)
+
+
+def _flatten(f: np.ndarray, scene: Scene) -> np.ndarray:
+    """A 3D cell array seen along z as the preview settings say; a 2D one as it is."""
+    if f.ndim == 2:
+        return f
+    if scene.output.projection == "max" and scene.output.preview != "pressure":
+        return f.max(axis=2)
+    return f[:, :, f.shape[2] // 2]
+
+
+def preview_image(host: world.State, scene: Scene) -> np.ndarray:
+    """The preview of a frame: uint8 RGB, y up, obstacles blended in grey, ``preview_scale`` pixels
+    per cell."""
+    out, g = scene.output, scene.config.grid
+    if out.preview is None:
+        raise ValueError('preview_image: the scene\'s output.preview is "none"')
+    f = preview_field(host, scene)
+    if out.preview_range is not None:
+        low, high = out.preview_range
+    elif out.colormap == "coolwarm":
+        m = float(np.nanmax(np.abs(f))) if f.size else 0.0
+        low, high = -m, m
+    else:
+        low, high = float(np.nanmin(f)), float(np.nanmax(f))
+    if not high - low > 1e-12 * max(1.0, abs(high)):
+        high = low + 1.0  # a uniform field: any range draws it
+    rgb = colormap(f, out.colormap, low, high).astype(float)
+    if scene.config.obstacles:
+        phi, _ = world.obstacle_fields(scene.config, float(host.t), jnp.result_type(float))
+        # Coverage ramps over one cell across the surface, like the solver's fluid fractions.
+        cover = _flatten(np.clip(0.5 - np.asarray(phi) / g.min_spacing, 0.0, 1.0), scene)
+        rgb = (1 - cover[..., None]) * rgb + cover[..., None] * _SOLID_GREY
+    img = np.transpose(rgb, (1, 0, 2))[::-1]  # [x, y] -> rows of y, top row highest
+    k = out.preview_scale
+    img = np.repeat(np.repeat(img, k, axis=0), k, axis=1)
+    return img.round().astype(np.uint8)
+
+
+def _save_png(path: str, img: np.ndarray) -> None:
+    import skimage.io  # only the outer loop needs it
+
+    _atomic(path, lambda tmp: skimage.io.imsave(tmp, img, check_contrast=False))
+
+
+# ---------------------------------------------------------------------------------------------
+# Progress.
+
+
+class _Progress:
+    """One status line on stderr, redrawn with a carriage return."""
+
+    def __init__(self, total: int, enabled: bool, stream=None):
+        self.total, self.enabled = total, enabled
+        self.stream = stream or sys.stderr
+        self.width = 0
+
+    def show(self, text: str) -> None:
+        if not self.enabled:
+            return
+        self.stream.write("\r" + text.ljust(self.width))
+        self.stream.flush()
+        self.width = max(self.width, len(text))
+
+    def frame(self, k, t, steps, ms_per_step, eta_s) -> None:
+        filled = int(20 * k / max(self.total, 1))
+        eta = f"{int(eta_s) // 60}:{int(eta_s) % 60:02d}" if math.isfinite(eta_s) else "?"
+        self.show(
+            f"frame {k:>{len(str(self.total))}}/{self.total} [{'#' * filled}{'.' * (20 - filled)}] "
+            f"t={t:.3f} s  steps {steps}  {ms_per_step:.1f} ms/step  ETA {eta}"
+        )
+
+    def close(self) -> None:
+        if self.enabled and self.width:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.width = 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop.
+
+
+def _record(host: world.State, scene: Scene, frame: int, n: int, dt: float, peak: float) -> dict:
+    vol = scene.config.grid.cell_volume
+    return {
+        "frame": frame,
+        "t": float(host.t),
+        "step": int(host.step),
+        "substeps": n,
+        "dt": dt,
+        "cfl": float(host.cfl),
+        "max_cfl": peak,
+        "pressure_iterations": int(host.pressure_iterations),
+        "pressure_residual": float(host.pressure_residual),
+        "integrals": {
+            name: float(np.sum(host.scalars[name], dtype=np.float64) * vol)
+            for name in scene.config.scalar_names
+        },
+    }
+
+
+def _nan_error(host: world.State, scene: Scene, frame: int, t0: float, step0: int, dt: float):
+    """The SimulationError for the field that first went non-finite, or None."""
+    names = world.field_names(scene.config)
+    steps = np.asarray(host.nan_step)
+    bad = [(int(s), i) for i, s in enumerate(steps) if s >= 0]
+    if not bad:
+        return None
+    first = min(s for s, _ in bad)
+    # On a tie a scalar is the likelier cause: within a step the fields drive the buoyancy, which
+    # drives the velocity, which drives the pressure.
+    order = list(range(2, len(names))) + [0, 1]
+    hits = [names[i] for i in order if steps[i] == first]
+    also = f" (also {', '.join(hits[1:])} in that step)" if len(hits) > 1 else ""
+    t = t0 + (first - step0 + 1) * dt
+    return SimulationError(
+        f"field {hits[0]!r} became NaN or infinite at step {first} (frame {frame}, t = {t:.4g} s){also}",
+        hits[0],
+        first,
+    )
+
+
+def run(
+    scene: Scene,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    frames: int | None = None,
+) -> dict:
+    """Simulate ``scene`` and write its frames, previews, checkpoint and summary under ``out_dir``.
+
+    Args:
+        scene: a scene from :func:`jaxerode.scene.load_scene`.
+        out_dir: output folder (created; existing files of an earlier run are overwritten).
+        resume: continue from ``out_dir/checkpoint.npz`` (the last complete frame) when it exists.
+        progress: draw a progress line on stderr.
+        frames: simulate up to this many frames instead of ``scene.frames``.
+
+    Returns the summary (also written to ``out_dir/summary.json``).
+
+    Raises:
+        SimulationError: a field went NaN or infinite, or the CFL number passed ``time.max_cfl``,
+            or a frame needed more than ``time.max_substeps`` steps.
+        SceneError: ``resume`` found a checkpoint of a different scene.
+    """
+    wall0 = time.perf_counter()
+    total = scene.frames if frames is None else int(frames)
+    if total < 1:
+        raise ValueError(f"run: frames must be >= 1, got {frames!r}")
+    config, params = scene.config, scene.params
+    out_dir = os.fspath(out_dir)
+    frame_dir, preview_dir = os.path.join(out_dir, "frames"), os.path.join(out_dir, "preview")
+    ckpt = os.path.join(out_dir, CHECKPOINT)
+    resuming = resume and os.path.exists(ckpt)
+    if scene.dt is not None and not resuming:  # parse_scene checked it, but a Scene may be assembled by hand
+        check_fixed_dt(scene.source, scene.dt, scene.frame_dt, config, scene.state)
+    os.makedirs(frame_dir, exist_ok=True)
+    if scene.output.preview is not None:
+        os.makedirs(preview_dir, exist_ok=True)
+    dtype = scene.state.pressure.dtype
+
+    def write_frame(host, k):
+        stem = f"frame_{k:05d}"
+        _save_npz(os.path.join(frame_dir, stem + ".npz"), frame_arrays(host, scene, k), compress=True)
+        if scene.output.preview is not None:
+            _save_png(os.path.join(preview_dir, stem + ".png"), preview_image(host, scene))
+
+    def meta(done, records):
+        return {"frame": done, "fingerprint": scene.fingerprint, "scene": scene.name, "records": records}
+
+    state, done, records, resumed_from = scene.state, 0, [], None
+    if resuming:
+        state, m = load_checkpoint(ckpt, scene.state)
+        if m.get("fingerprint") != scene.fingerprint:
+            raise SceneError(
+                f"{ckpt}: written by a different scene (or one changed since); "
+                "run without --resume to start over"
+            )
+        done = resumed_from = int(m["frame"])
+        records = list(m["records"])[: done + 1]
+    else:
+        host = jax.device_get(state)
+        records.append(_record(host, scene, 0, 0, 0.0, 0.0))
+        write_frame(host, 0)
+        save_checkpoint(ckpt, state, meta(0, records))
+
+    summary = {
+        "scene": scene.name,
+        "description": scene.description,
+        "source": scene.source,
+        "status": "running",
+        "grid": {
+            "shape": list(config.grid.shape),
+            "spacing": list(config.grid.spacing),
+            "origin": list(config.grid.origin),
+            "periodic": list(config.grid.periodic),
+        },
+        "fields": list(config.scalar_names),
+        "frames": max(total, done),
+        "frame_dt": scene.frame_dt,
+        "dt": scene.dt,
+        "resumed_from": resumed_from,
+    }
+    limit = jnp.asarray(scene.max_cfl, dtype)
+    bar = _Progress(total, progress)
+    steps_run, step_time, compile_time = 0, 0.0, 0.0
+
+    def finish(status, error=None):
+        host_step = int(records[-1]["step"]) if records else 0
+        summary.update(
+            status=status,
+            error=error,
+            total_steps=host_step,
+            steps_this_run=steps_run,
+            wall_time_s=time.perf_counter() - wall0,
+            compile_time_s=compile_time,
+            step_time_s=step_time,
+            ms_per_step=1e3 * step_time / steps_run if steps_run else None,
+            per_frame=records,
+        )
+        _save_json(os.path.join(out_dir, SUMMARY), summary)
+        return summary
+
+    try:
+        if done < total:
+            # Compile once up front (zero steps) so the timings below are of stepping alone.
+            bar.show("compiling...")
+            t0 = time.perf_counter()
+            jax.block_until_ready(_advance(state, params, jnp.asarray(0, jnp.int32), limit, config=config))
+            compile_time = time.perf_counter() - t0
+        frame_wall = []
+        for k in range(done + 1, total + 1):
+            f0 = time.perf_counter()
+            speed = speed_bound(config, state)
+            if not math.isfinite(speed):
+                step = int(state.step)
+                raise SimulationError(
+                    f"field 'velocity' is NaN or infinite at step {step} (frame {k})", "velocity", step
+                )
+            n = substeps(scene, speed)
+            if n > scene.max_substeps:
+                raise SimulationError(
+                    f"field 'velocity' is blowing up at step {int(state.step)} (frame {k}): max speed "
+                    f"{speed:.3g} needs {n} substeps per frame, over time.max_substeps = "
+                    f"{scene.max_substeps}",
+                    "velocity",
+                    int(state.step),
+                )
+            dt = scene.dt if scene.dt is not None else scene.frame_dt / n
+            t0_frame, step0 = (k - 1) * scene.frame_dt, int(state.step)
+            # Each frame starts at exactly (k - 1) frame_dt: no round-off drift over long runs.
+            state = eqx.tree_at(
+                lambda s: (s.dt, s.t), state, (jnp.asarray(dt, dtype), jnp.asarray(t0_frame, dtype))
+            )
+            s0 = time.perf_counter()
+            new, peak, first = _advance(state, params, jnp.asarray(n, jnp.int32), limit, config=config)
+            host = jax.device_get(new)
+            step_time += time.perf_counter() - s0
+            steps_run += n
+            err = _nan_error(host, scene, k, t0_frame, step0, dt)
+            if err is not None:
+                raise err
+            if int(first) >= 0:
+                raise SimulationError(
+                    f"field 'velocity' is unstable at step {int(first)} (frame {k}): CFL number "
+                    f"{float(peak):.3g} is over time.max_cfl = {scene.max_cfl:g}",
+                    "velocity",
+                    int(first),
+                )
+            state = new
+            records.append(_record(host, scene, k, n, dt, float(peak)))
+            if k % scene.output.every == 0 or k == total:
+                write_frame(host, k)
+            save_checkpoint(ckpt, host, meta(k, records))
+            frame_wall.append(time.perf_counter() - f0)
+            eta = (total - k) * sum(frame_wall) / len(frame_wall)
+            bar.frame(k, float(host.t), int(host.step), 1e3 * step_time / steps_run, eta)
+        bar.close()
+    except SimulationError as e:
+        bar.close()
+        finish("failed", str(e))
+        raise
+    except BaseException:
+        bar.close()
+        raise
+    return finish("complete")
