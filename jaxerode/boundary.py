@@ -103,6 +103,7 @@ def is_closed(bcs: Boundaries) -> bool:
 
 
 def wall_velocity(side: Side, ndim: int) -> tuple[float, ...]:
+    """A wall's own velocity (length/time), zero unless the side moves (a lid)."""
     return side.velocity if side.velocity is not None else (0.0,) * ndim
 
 

@@ -159,6 +159,8 @@ def integer(*, low=None) -> Parser:
 
 
 def boolean() -> Parser:
+    """A parser for a TOML boolean (numbers are not accepted)."""
+
     def parse(v, path, ctx):
         if not isinstance(v, bool):
             ctx.fail(path, v, f"must be true or false, got {_typename(v)}")

@@ -1,0 +1,177 @@
+"""Grids, stencils, sampling, boundary ghosts, the rollout, and the public API's documentation."""
+
+import inspect
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxerode as je
+from jaxerode.boundary import pad_cells, pad_face
+from jaxerode.fluid.advect import velocity_on_layout
+from jaxerode.grid import divergence, laplacian, sample, sample_displaced
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_sample_displaced_equals_gather_sampling(ndim, periodic):
+    n = 8
+    g = je.Grid((n,) * ndim, 0.25, origin=(1.0,) * ndim, periodic=(periodic,) * ndim)
+    bcs = je.periodic_box(ndim) if periodic else je.closed_box(ndim)
+    key = jax.random.PRNGKey(ndim)
+    q = jax.random.normal(key, g.shape)
+    qp = pad_cells(q, g, bcs)
+    disp = [jax.random.uniform(jax.random.fold_in(key, a), g.shape, minval=-1, maxval=1) for a in range(ndim)]
+    x = g.cell_centres()
+    points = x + jnp.stack(disp, -1) * jnp.asarray(g.spacing)
+    ref, lo_ref, hi_ref = sample(g, qp, g.offsets(None), points, with_bounds=True)
+    val, lo, hi = sample_displaced(qp, disp, with_bounds=True)
+    np.testing.assert_allclose(val, ref, atol=1e-12)
+    np.testing.assert_allclose(lo, lo_ref, atol=1e-12)
+    np.testing.assert_allclose(hi, hi_ref, atol=1e-12)
+
+
+def test_linear_sampling_is_exact_for_linear_fields_and_cubic_for_cubics_in_the_interior():
+    g = je.Grid((16, 12), (0.1, 0.2), origin=(-0.5, 0.3))
+    bcs = je.closed_box(2)
+    x = g.cell_centres()
+    lin = 2.0 * x[..., 0] - 3.0 * x[..., 1] + 1.0
+    pts = jnp.array([[0.1, 1.1], [0.73, 2.0], [-0.3, 0.7]])
+    exact = 2.0 * pts[:, 0] - 3.0 * pts[:, 1] + 1.0
+    np.testing.assert_allclose(sample(g, pad_cells(lin, g, bcs), g.offsets(None), pts), exact, atol=1e-12)
+    cub = x[..., 0] ** 3 - x[..., 1] ** 2
+    got = sample(g, pad_cells(cub, g, bcs), g.offsets(None), pts, order=3)
+    # Catmull-Rom reproduces quadratics exactly; the clamp may act only at extrema
+    ref = pts[:, 0] ** 3 - pts[:, 1] ** 2
+    np.testing.assert_allclose(got, ref, atol=2e-3)
+
+
+def test_stencils_second_order():
+    errs = []
+    for n in (16, 32, 64):
+        g = je.Grid((n, n), 1.0 / n, periodic=(True, True))
+        bcs = je.periodic_box(2)
+        x = g.cell_centres()
+        f = jnp.sin(2 * jnp.pi * x[..., 0]) * jnp.cos(2 * jnp.pi * x[..., 1])
+        lap = laplacian(pad_cells(f, g, bcs), g.spacing)
+        errs.append(float(jnp.max(jnp.abs(lap + 8 * jnp.pi**2 * f))))
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(orders > 1.9), orders
+
+
+def test_divergence_of_rigid_rotation_vanishes_and_layout_average_is_exact_for_linear_fields():
+    g = je.Grid((12, 10, 8), 0.1)
+    bcs = je.closed_box(3)
+    omega = jnp.array([0.3, -1.0, 2.0])
+    u = tuple(jnp.cross(omega, g.face_centres(a) - 0.5)[..., a] for a in range(3))
+    assert float(jnp.max(jnp.abs(divergence(u, g.spacing, g.periodic)))) < 1e-12
+    slip = tuple((je.Side(slip=True), je.Side(slip=True)) for _ in range(3))
+    for axis in (None, 0, 1, 2):
+        vel = velocity_on_layout(u, g, slip, axis)
+        x = g.cell_centres() if axis is None else g.face_centres(axis)
+        exact = jnp.cross(omega, x - 0.5)
+        for b in range(3):
+            inner = tuple(slice(1, -1) for _ in range(3))  # ghosts copy at the walls
+            np.testing.assert_allclose(vel[b][inner], exact[..., b][inner], atol=1e-12)
+
+
+def test_no_slip_ghost_puts_the_wall_velocity_on_the_wall():
+    g = je.Grid((6, 6), 1.0 / 6)
+    lid = ((je.Side(), je.Side()), (je.Side(), je.Side(velocity=(2.0, 0.0))))
+    u = jnp.ones(g.face_shape(0)) * 0.5
+    up = pad_face(u, 0, g, lid)
+    np.testing.assert_allclose(0.5 * (up[:, -1] + up[:, -2]), 2.0)  # mean across the top wall
+    np.testing.assert_allclose(0.5 * (up[:, 0] + up[:, 1]), 0.0)  # still bottom wall
+
+
+def test_rollout_equals_repeated_steps_and_observes_every_step():
+    g = je.Grid((12, 12), 1.0 / 12)
+    cfg = je.Config(
+        g,
+        scalars=(je.ScalarField("smoke"),),
+        buoyancy_density="smoke",
+        obstacles=(je.Obstacle("box", (0.5, 0.6), (0.1, 0.05)),),
+    )
+    x = g.cell_centres()
+    params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0, kappa={"smoke": 1e-3})
+    state = je.make_state(cfg, scalars={"smoke": jnp.exp(-jnp.sum((x - 0.3) ** 2, -1) / 0.01)}, dt=0.02)
+    step = je.make_step(cfg)
+    ref = state
+    for _ in range(7):
+        ref = step(ref, params)
+    out, obs = jax.jit(lambda s: je.rollout(s, params, cfg, 7, chunk=3, observe=lambda s: s.t))(state)
+    np.testing.assert_allclose(out.scalars["smoke"], ref.scalars["smoke"], atol=1e-12)
+    np.testing.assert_allclose(out.u[1], ref.u[1], atol=1e-12)
+    np.testing.assert_allclose(obs, 0.02 * np.arange(1, 8), atol=1e-12)
+    assert int(out.step) == 7 and int(out.pressure_iterations) > 0
+    assert float(out.pressure_residual) <= cfg.pressure.rtol
+    assert np.all(np.asarray(out.nan_step) == -1)
+
+
+def test_nan_step_names_the_first_bad_step():
+    g = je.Grid((8, 8), 1.0 / 8)
+    cfg = je.Config(g, scalars=(je.ScalarField("dye", diffuse=False),))
+    dye = jnp.zeros(g.shape).at[3, 3].set(jnp.nan)
+    state = je.make_state(cfg, scalars={"dye": dye}, dt=0.01)
+    out = je.rollout(state, je.make_params(cfg), cfg, 3)
+    names = je.world.field_names(cfg)
+    assert int(out.nan_step[names.index("dye")]) == 0
+    assert int(out.nan_step[names.index("velocity")]) == -1
+
+
+def test_config_rejects_bad_values_with_the_field_name():
+    g = je.Grid((8, 8), 0.1)
+    with pytest.raises(ValueError, match="cfl"):
+        je.Config(g, cfl=1.5)
+    with pytest.raises(ValueError, match="advection"):
+        je.Config(g, advection="upwind")
+    with pytest.raises(ValueError, match="spacing"):
+        je.Grid((8, 8), -0.1)
+    with pytest.raises(ValueError, match="periodic"):
+        je.Config(g, boundaries=((je.Side("periodic"), je.Side()), (je.Side(), je.Side())))
+    with pytest.raises(ValueError, match="tangential"):
+        je.Config(g, boundaries=((je.Side(), je.Side(velocity=(1.0, 0.0))), (je.Side(), je.Side())))
+    with pytest.raises(ValueError, match="buoyancy_density"):
+        je.Config(g, buoyancy_density="smoke")
+
+
+def _public_callables():
+    import jaxerode.boundary
+    import jaxerode.diffusion
+    import jaxerode.fluid.advect
+    import jaxerode.fluid.multigrid
+    import jaxerode.fluid.pcg
+    import jaxerode.fluid.pressure
+    import jaxerode.grid
+    import jaxerode.shapes
+    import jaxerode.world
+
+    modules = [
+        je,
+        jaxerode.boundary,
+        jaxerode.diffusion,
+        jaxerode.fluid.advect,
+        jaxerode.fluid.multigrid,
+        jaxerode.fluid.pcg,
+        jaxerode.fluid.pressure,
+        jaxerode.grid,
+        jaxerode.shapes,
+        jaxerode.world,
+        je.scene,
+        je.simulate,
+    ]
+    seen = {}
+    for mod in modules:
+        for name, obj in vars(mod).items():
+            if name.startswith("_") or not (inspect.isfunction(obj) or inspect.isclass(obj)):
+                continue
+            # objects defined under their own name (not parsers built by a factory)
+            if getattr(obj, "__module__", "").startswith("jaxerode") and obj.__name__ == name:
+                seen[f"{obj.__module__}.{name}"] = obj
+    return seen
+
+
+def test_every_public_function_and_class_has_a_docstring():
+    missing = [name for name, obj in _public_callables().items() if not (obj.__doc__ or "").strip()]
+    assert not missing, missing
