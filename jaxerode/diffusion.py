@@ -14,7 +14,9 @@ through lineax, so ``c`` (a Params leaf) gets its derivative from the implicit f
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from .boundary import Boundaries, boundary_face_mask, pad_cells, pad_face
 from .grid import Grid, cell_gradient, divergence, laplacian
@@ -47,7 +49,13 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
         return free * (v - theta * c_dt * (lap(free * v) - lap0)) + (1.0 - free) * v
 
     diag = 1.0 + theta * c_dt * diag_bound * free
-    return solve_spd(apply, rhs, rtol=rtol, max_steps=max_steps, preconditioner=lambda r: r / diag, y0=q)
+    # No warm start: lineax reuses the options in the tangent solves of jax.jvp, where the field
+    # itself is a poor first guess. The norm bound lets PCG stop at the attainable accuracy.
+    anorm = jax.lax.stop_gradient(1.0 + theta * c_dt * diag_bound)
+    out, stats = solve_spd(
+        apply, rhs, rtol=rtol, max_steps=max_steps, preconditioner=lambda r: r / diag, anorm=anorm
+    )
+    return checkpoint_name(out, "linear_solve"), stats
 
 
 def diffuse_scalar(S, kappa_dt, grid: Grid, bcs: Boundaries, fractions, name="", theta=1.0, rtol=1e-6, max_steps=200):

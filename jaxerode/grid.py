@@ -19,6 +19,7 @@ import dataclasses
 import itertools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -318,6 +319,10 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
     times faster on CPU. With ``with_bounds=True`` also returns the minimum and maximum of the 2^d
     samples of the cell that contains each displaced point.
     """
+    # Materialise the inputs: otherwise XLA fuses whatever computed them (a padded, averaged trace
+    # velocity) into each of the 3^d shifted reads and recomputes it 3^d times (measured: 2.5x to
+    # 5x slower at 64^3).
+    xp, disp = jax.lax.optimization_barrier((xp, list(disp)))
     disp = [jnp.clip(s, -1.0, 1.0) for s in disp]
     hats = [(jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0)) for s in disp]
     nb = neighbours(xp)

@@ -25,8 +25,8 @@ from jaxtyping import Array, Float, Int
 from . import boundary as bc
 from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_faces
-from .fluid.pressure import PressureConfig, fluid_fractions, project
-from .grid import Grid, cell_gradient, cells_to_faces
+from .fluid.pressure import PressureConfig, fluid_fractions, project, subtract_gradient
+from .grid import Grid, cells_to_faces
 from .shapes import Obstacle
 
 
@@ -291,7 +291,8 @@ def step(state: State, params: Params, config: Config) -> State:
     q_half = 0.5 * state.pressure * dt / params.density
     u = state.u
     if config.pressure_predictor:
-        u = _apply_gradient(u, q_half, fractions, u_solid, config)
+        u = subtract_gradient(u, q_half, g, bcs)
+        u = tuple(jnp.where(f > 0, ua, us) for ua, f, us in zip(u, fractions, u_solid))
     u = advect_faces(u, g, bcs, flux_u, dt, config.advection, config.interpolation)
 
     # Sources.
@@ -359,18 +360,6 @@ def step(state: State, params: Params, config: Config) -> State:
     )
 
 
-def _apply_gradient(u, q, fractions, u_solid, config):
-    """``u - grad q`` on the faces the projection may change (as ``project`` applies it)."""
-    g, bcs = config.grid, config.boundaries
-    qp = bc.pad_pressure(q, g, bcs)
-    out = []
-    for a, (ua, f, us) in enumerate(zip(u, fractions, u_solid)):
-        m = bc.boundary_face_mask(g, bcs, a, ua.dtype)
-        ua = ua - m * cell_gradient(qp, a, g.spacing[a], g.periodic[a])
-        out.append(jnp.where(f > 0, ua, us))
-    return tuple(out)
-
-
 def make_step(config: Config):
     """``step(state, params) -> state`` for this Config, jitted."""
     return jax.jit(functools.partial(step, config=config))
@@ -381,7 +370,8 @@ def rollout(state: State, params: Params, config: Config, n_steps: int, chunk: i
 
     Reverse-mode memory grows with ``n_steps / chunk + chunk`` states instead of ``n_steps``: the
     outer scan keeps one state per chunk and each chunk is recomputed during the backward pass
-    (``jax.checkpoint``). Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree``
+    (``jax.checkpoint``), except for the results of its linear solves, which are kept (one field per
+    solve per step) so that no solve runs twice. Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree``
     also returns the stacked observations after every step.
 
     Returns ``state`` or ``(state, observations)``.
@@ -395,8 +385,12 @@ def rollout(state: State, params: Params, config: Config, n_steps: int, chunk: i
         s = step(s, params, config)
         return s, obs_fn(s)
 
+    # Keep the linear solves' results through the checkpoint (one field per solve and step):
+    # the backward pass then recomputes only the cheap explicit parts of each chunk, not its solves.
+    policy = jax.checkpoint_policies.save_only_these_names("linear_solve")
+
     def scan_steps(length):
-        return jax.checkpoint(lambda s: jax.lax.scan(one, s, None, length=length))
+        return jax.checkpoint(lambda s: jax.lax.scan(one, s, None, length=length), policy=policy)
 
     def blocks(s, count):
         return jax.lax.scan(lambda s, _: scan_steps(chunk)(s), s, None, length=count)

@@ -19,6 +19,10 @@ import lineax as lx
 from jax import lax
 
 
+# Safety factor of the attainable-accuracy floor (see PCG.compute).
+ATTAINABLE = 1.0
+
+
 def _dot(a, b):
     return jnp.vdot(a, b).real
 
@@ -26,12 +30,16 @@ def _dot(a, b):
 class PCG(lx.AbstractLinearSolver):
     """PCG on a symmetric positive (semi)definite operator whose vectors are single arrays.
 
+    Stops when the true residual ``||b - A y|| <= max(rtol ||b||, atol, 4 eps (anorm ||y|| + ||b||))``.
     Options: ``preconditioner`` (a symmetric positive definite ``lineax`` operator), ``y0`` (a warm
-    start). Stats: ``num_steps`` and ``residual`` (the true relative residual of the result).
+    start), ``atol`` (an absolute floor) and ``anorm`` (a bound on ``||A||``; the last term is the
+    accuracy floating point can attain, below which no test can pass). Stats: ``num_steps`` and
+    ``residual`` (the true relative residual of the result).
     """
 
     rtol: float
     max_steps: int
+    atol: float = 0.0
 
     def init(self, operator, options):
         if not lx.is_positive_semidefinite(operator):
@@ -45,25 +53,36 @@ class PCG(lx.AbstractLinearSolver):
         apply_m = (lambda r: r) if precond is None else precond.mv
         y0 = options.get("y0", jnp.zeros_like(b))
         bnorm = jnp.sqrt(_dot(b, b))
-        tol = self.rtol * bnorm
+        tol = jnp.maximum(self.rtol * bnorm, options.get("atol", self.atol))
+        # Attainable accuracy: the computed b - A y carries a roundoff of about eps ||A|| ||y||,
+        # so a tolerance below that can never be confirmed (with a warm start ||y|| can dwarf ||b||).
+        anorm = options.get("anorm")
+        eps = jnp.finfo(b.dtype).eps
+
+        def threshold(y):
+            if anorm is None:
+                return tol
+            return jnp.maximum(tol, ATTAINABLE * eps * (anorm * jnp.sqrt(_dot(y, y)) + bnorm))
 
         r0 = b - operator.mv(y0)
         z0 = apply_m(r0)
         gamma0 = _dot(r0, z0)
 
         def cond(carry):
-            _, r, _, gamma, k = carry
-            return (jnp.sqrt(_dot(r, r)) > tol) & (k < self.max_steps) & (gamma > 0)
+            y, r, _, gamma, k = carry
+            return (jnp.sqrt(_dot(r, r)) > threshold(y)) & (k < self.max_steps) & (gamma > 0)
 
         def body(carry):
             y, r, p, gamma, k = carry
             ap = operator.mv(p)
             alpha = gamma / _dot(p, ap)
             y = y + alpha * p
-            # Recompute the true residual now and then: the recurrence drifts in float32.
-            r = lax.cond(
-                (k + 1) % 25 == 0, lambda: b - operator.mv(y), lambda: r - alpha * ap
-            )
+            r = r - alpha * ap
+            # The recurrence drifts from the true residual in float32: recompute it every 25
+            # steps, and whenever the recurrence claims convergence, so that the stopping test
+            # (and the reported residual) is the true one.
+            refresh = ((k + 1) % 25 == 0) | (jnp.sqrt(_dot(r, r)) <= threshold(y))
+            r = lax.cond(refresh, lambda: b - operator.mv(y), lambda: r)
             z = apply_m(r)
             gamma_new = _dot(r, z)
             p = z + (gamma_new / gamma) * p
@@ -74,7 +93,9 @@ class PCG(lx.AbstractLinearSolver):
         res = b - operator.mv(y)
         rel = jnp.sqrt(_dot(res, res)) / jnp.where(bnorm > 0, bnorm, 1.0)
         result = lx.RESULTS.where(
-            (k >= self.max_steps) & (rel > self.rtol), lx.RESULTS.max_steps_reached, lx.RESULTS.successful
+            (k >= self.max_steps) & (jnp.sqrt(_dot(res, res)) > threshold(y)),
+            lx.RESULTS.max_steps_reached,
+            lx.RESULTS.successful,
         )
         return y, result, {"num_steps": k, "residual": rel}
 
@@ -94,8 +115,11 @@ class PCG(lx.AbstractLinearSolver):
         return True
 
 
-def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None):
+def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=None, anorm=None):
     """Solve ``A y = b`` for a symmetric positive definite, matrix-free ``apply``.
+
+    Stops at ``||b - A y|| <= max(rtol ||b||, atol, 4 eps (anorm ||y|| + ||b||))`` (L2 norms; ``atol``
+    and ``anorm``, a bound on the operator's norm, may be traced).
 
     Returns ``(y, stats)``. The preconditioner and warm start shape the iteration only, not the
     answer, so they are held out of differentiation (lineax requires that of its options).
@@ -108,6 +132,10 @@ def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None):
         options["preconditioner"] = lx.FunctionLinearOperator(preconditioner, struct, tags)
     if y0 is not None:
         options["y0"] = y0
+    if atol is not None:
+        options["atol"] = jnp.asarray(atol, b.dtype)
+    if anorm is not None:
+        options["anorm"] = jnp.asarray(anorm, b.dtype)
     dyn, static = eqx.partition(options, eqx.is_array)
     options = eqx.combine(lax.stop_gradient(dyn), static)
     sol = lx.linear_solve(op, b, PCG(rtol=rtol, max_steps=max_steps), options=options, throw=False)

@@ -18,13 +18,23 @@ cells become identity rows with a zero right-hand side and their neighbours see 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from ..boundary import Boundaries, boundary_face_mask, is_closed, pad_cells, pad_pressure
 from ..grid import Grid, cell_gradient, cells_to_faces, divergence
 from . import multigrid
 from .pcg import solve_spd
+
+
+# The absolute residual floor of the pressure solve, in units of eps |flux|_max / dx sqrt(N_fluid).
+# Measured on projected (divergence-free) fields in float32 at 128^2 and 64^3, CG stalls at
+# 1e-6 to 6e-6 of these units; a step's right-hand side is about 1e4 of them. The floor only matters
+# when the right-hand side is itself roundoff (a flow at rest), where a relative test cannot pass.
+ROUNDOFF_FLOOR = 1e-2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,27 +134,34 @@ def project(
         u_star: MAC velocity (length/time) whose boundary faces already hold the prescribed values.
         fractions: per-face fluid fractions (``fluid_fractions``).
         u_solid: MAC velocity of the solids (length/time), used where a face is (partly) solid.
-        q0: warm start for ``q = p dt / rho`` (length^2/time).
+        q0: warm start for ``q = p dt / rho`` (length^2/time); the result does not depend on it.
         config: tolerance, iteration cap and preconditioner.
 
     Returns:
-        ``(u, q, stats)`` with ``stats = {"num_steps", "residual"}``; ``u`` equals ``u_solid`` on
-        fully solid faces.
+        ``(u, q, stats)`` with ``stats = {"num_steps", "residual"}`` (``residual``: the true
+        residual relative to that of the warm start); ``u`` equals ``u_solid`` on fully solid faces.
     """
     weights = face_weights(grid, bcs, fractions)
-    flux = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, u_star, u_solid))
-    rhs = -divergence(flux, grid.spacing, grid.periodic)
     apply, diag, fluid = poisson(grid, bcs, weights, dirichlet)
-    rhs = rhs * fluid
+    # Increment form: apply the warm start's gradient first and solve for the correction from zero.
+    # The same projection, but the divergence left behind carries the roundoff of the correction
+    # (eps ||A|| ||dq||) instead of that of the whole pressure, which in float32 at 256^2 stalled
+    # the solve near a relative residual of 2e-4. The residual is then relative to the warm start's
+    # initial residual, as PhiML measures it.
+    u_star = subtract_gradient(u_star, q0 * fluid, grid, bcs)
+    flux = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, u_star, u_solid))
+    rhs = -divergence(flux, grid.spacing, grid.periodic) * fluid
     closed = is_closed(bcs) and dirichlet is None
+    anorm = 2.0 * jnp.max(diag)
     if closed:
         # Remove the constant null space: zero-mean right-hand side and a rank-one term.
         nfluid = jnp.maximum(jnp.sum(fluid), 1.0)
         rhs = rhs - fluid * (jnp.sum(rhs) / nfluid)
-        scale = jnp.sum(diag * fluid) / nfluid
+        scale_rank_one = jnp.sum(diag * fluid) / nfluid
+        anorm = anorm + scale_rank_one
 
         def operator(q):
-            return apply(q) + fluid * (scale * jnp.sum(q * fluid) / nfluid)
+            return apply(q) + fluid * (scale_rank_one * jnp.sum(q * fluid) / nfluid)
 
     else:
         operator = apply
@@ -155,17 +172,34 @@ def project(
         precond = lambda r: r / diag  # noqa: E731
     else:
         precond = None
-    q, stats = solve_spd(
-        operator, rhs, rtol=config.rtol, max_steps=config.max_iterations, preconditioner=precond, y0=q0
+    # An absolute floor: without it a right-hand side that is only roundoff (a flow already
+    # divergence free) runs PCG to max_iterations chasing a relative tolerance it cannot meet.
+    eps = jnp.finfo(rhs.dtype).eps
+    scale = functools.reduce(jnp.maximum, [jnp.max(jnp.abs(fa)) / h for fa, h in zip(flux, grid.spacing)])
+    atol = ROUNDOFF_FLOOR * eps * scale * jnp.sqrt(jnp.sum(fluid))
+    dq, stats = solve_spd(
+        operator,
+        rhs,
+        rtol=config.rtol,
+        max_steps=config.max_iterations,
+        preconditioner=precond,
+        atol=jax.lax.stop_gradient(atol),
+        anorm=jax.lax.stop_gradient(anorm),
     )
-    qp = pad_pressure(q * fluid, grid, bcs)
-    u = []
-    for a, (ua, f, us) in enumerate(zip(u_star, fractions, u_solid)):
-        g = cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
-        m = boundary_face_mask(grid, bcs, a, ua.dtype)
-        ua = ua - m * g
-        u.append(jnp.where(f > 0, ua, us))
-    return tuple(u), q, stats
+    # Named, so that a checkpointed rollout can keep it instead of solving again on the way back.
+    dq = checkpoint_name(dq, "linear_solve")
+    u = subtract_gradient(u_star, dq * fluid, grid, bcs)
+    u = tuple(jnp.where(f > 0, ua, us) for ua, f, us in zip(u, fractions, u_solid))
+    return u, (q0 + dq) * fluid, stats
+
+
+def subtract_gradient(u, q, grid: Grid, bcs: Boundaries):
+    """``u - grad q`` on the faces whose velocity the projection may change."""
+    qp = pad_pressure(q, grid, bcs)
+    return tuple(
+        ua - boundary_face_mask(grid, bcs, a, ua.dtype) * cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
+        for a, ua in enumerate(u)
+    )
 
 
 def flux_divergence(u, grid: Grid, fractions, u_solid):

@@ -1,0 +1,651 @@
+#!/usr/bin/env python
+"""Speed benchmark of the jaxerode fluid step: buoyant smoke past an obstacle, in 2D and 3D.
+
+Prints one JSON object per case on stdout, one per line; progress goes to stderr. Each case runs in
+its own subprocess (this script re-invoked with ``--case NAME``) so that its peak resident memory
+(``peak_rss_mb``, from ``getrusage``, compilation included) and its compilation caches do not leak
+into the next case.
+
+Set-up, the same for every case and for the peer: a closed box of unit height (no-slip walls), a
+sphere (a disc in 2D) of radius 0.12 at (0.5, 0.55[, 0.5]), a smoke source of radius 0.06 at
+(0.5, 0.12[, 0.5]) emitting 5 units per second, Boussinesq buoyancy from the smoke
+(acceleration = -gravity * smoke, gravity 9.81 down the y axis), no viscosity, float32, a fixed
+time step of 1/256 at every resolution, pressure projection to a relative residual of 1e-5. The
+flow is spun up for ``--warmup`` steps (which include compilation), then ``--steps`` steps are
+timed in jitted chunks of ``--chunk`` steps (``jaxerode.rollout``, a ``lax.scan``), each chunk
+ended by ``jax.block_until_ready``; ``ms_per_step`` is the median over chunks of chunk time / chunk.
+
+Cases (``--list`` prints them):
+
+* ``smoke2d_128_sl``, ``smoke2d_256_sl``, ``smoke3d_64_sl``: semi-Lagrangian advection, side by side
+  with PhiFlow when it is importable (``peer_*`` keys).
+* ``smoke2d_128_mc``, ``smoke2d_256_mc``, ``smoke3d_64_mc``: jaxerode's default MacCormack advection.
+* ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
+  respect to all Params and the initial smoke field) over the time of the same 10 steps forward
+  (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs.
+* ``grad_128_mc``: the same with MacCormack advection.
+
+The peer is PhiFlow 3 (``pip install phiflow==3.4.0``, the ``bench`` extra) on its JAX backend:
+float32, semi-Lagrangian advection with a midpoint (RK2) back-trace like jaxerode's, buoyancy, and
+``fluid.make_incompressible`` with ``Solve('CG', rel_tol=1e-5, abs_tol=0, rank_deficiency=0)``,
+warm-started from the last pressure, each step one call of a ``jit_compile``-d step function.
+Note PhiML's CG measures its relative tolerance against the *initial* residual (the warm start's),
+jaxerode's PCG against the right-hand side: PhiFlow's stopping test is the stricter one.
+
+Usage::
+
+    python benchmarks/fluid.py                 # every case
+    python benchmarks/fluid.py --quick         # the 128x128 cases, well under three minutes
+    python benchmarks/fluid.py --cases smoke2d_128_sl,grad_128_sl --steps 40
+    python benchmarks/fluid.py --no-peer       # jaxerode only
+    python benchmarks/fluid.py --peer-python /root/venv-bench/bin/python   # PhiFlow in another venv
+
+Targets (2-core CPU): 2D 128x128 under 4 ms per step, 256x256 under 12 ms, 3D 64^3 under 40 ms,
+the gradient through 10 steps under 3x the forward run. Each line carries its target and a
+``meets_target`` boolean.
+
+Main keys: ``ms_per_step`` (median; ``_min``/``_max`` over the chunks), ``pressure_iterations`` and
+``pressure_residual`` (PCG of the last timed step; ``pressure_converged`` is residual <= 1e-5),
+``cfl`` and ``sim_time`` (how developed the plume is), ``finite`` (no NaN or inf), ``smoke_integral``
+(total smoke, a check that both codes simulate the same thing), ``first_call_s`` (the first call,
+compilation included), ``peak_rss_mb`` (the case's own process), ``load_avg_1min_before`` (the
+machine's load when the case started), ``machine``; PhiFlow's values carry a ``peer_`` prefix, and
+``peer_over_jaxerode`` is the ratio of the two times per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+RESULT_TAG = "@@fluid-bench-result "
+
+# --- The physical set-up (shared by jaxerode and the peer) -------------------------------------
+OBSTACLE_CENTRE = (0.5, 0.55, 0.5)
+OBSTACLE_RADIUS = 0.12
+SOURCE_CENTRE = (0.5, 0.12, 0.5)
+SOURCE_RADIUS = 0.06
+SOURCE_RATE = 5.0  # smoke units per second
+GRAVITY = 9.81  # length / time^2, along -y
+BUOYANCY_ALPHA = -1.0  # jaxerode's alpha: acceleration = gravity * alpha * smoke (light smoke rises)
+DT = 1.0 / 256.0  # the same fixed time step at every resolution
+RTOL = 1e-5
+GRAD_STEPS = 10
+
+
+def _case(kind, n, ndim, advection, target, quick, peer=False, peer_quick=True):
+    return {
+        "kind": kind,
+        "n": n,
+        "ndim": ndim,
+        "advection": advection,
+        "target": target,
+        "quick": quick,
+        "peer": peer,
+        "peer_quick": peer_quick,
+    }
+
+
+SL, MC = "semi_lagrangian", "maccormack"
+CASES = {
+    "smoke2d_128_sl": _case("smoke", 128, 2, SL, 4.0, quick=True, peer=True),
+    "smoke2d_128_mc": _case("smoke", 128, 2, MC, 4.0, quick=True),
+    # PhiFlow's gradient compiles for about a minute: in --quick, jaxerode only.
+    "grad_128_sl": _case("grad", 128, 2, SL, 3.0, quick=True, peer=True, peer_quick=False),
+    "grad_128_mc": _case("grad", 128, 2, MC, 3.0, quick=False),
+    "smoke2d_256_sl": _case("smoke", 256, 2, SL, 12.0, quick=False, peer=True),
+    "smoke2d_256_mc": _case("smoke", 256, 2, MC, 12.0, quick=False),
+    "smoke3d_64_sl": _case("smoke", 64, 3, SL, 40.0, quick=False, peer=True),
+    "smoke3d_64_mc": _case("smoke", 64, 3, MC, 40.0, quick=False),
+}
+
+
+def log(*args):
+    print(*args, file=sys.stderr, flush=True)
+
+
+def peak_rss_mb() -> float:
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
+    return round(kb / (1024.0 if sys.platform != "darwin" else 1024.0**2), 1)
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict:
+    from importlib import metadata
+
+    info = {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+    for package in ("jax", "jaxlib"):
+        try:
+            info[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    if hasattr(os, "sched_getaffinity"):
+        info["cores_usable"] = len(os.sched_getaffinity(0))
+    return info
+
+
+def load_avg() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
+def source_mask(n: int, ndim: int):
+    """Source rate on the cells whose centre lies in the source sphere (numpy, float32)."""
+    import numpy as np
+
+    x = (np.arange(n) + 0.5) / n
+    xs = np.stack(np.meshgrid(*[x] * ndim, indexing="ij"), axis=-1)
+    inside = np.linalg.norm(xs - np.asarray(SOURCE_CENTRE[:ndim]), axis=-1) < SOURCE_RADIUS
+    return (inside * SOURCE_RATE).astype(np.float32)
+
+
+def chunk_means(per_step_ms: list[float], chunk: int) -> list[float]:
+    """Mean ms per step of each consecutive group of ``chunk`` single-step timings."""
+    return [statistics.fmean(per_step_ms[i : i + chunk]) for i in range(0, len(per_step_ms), chunk)]
+
+
+# --- jaxerode -----------------------------------------------------------------------------------
+def jaxerode_setup(spec):
+    import jax.numpy as jnp
+
+    import jaxerode as je
+
+    n, ndim = spec["n"], spec["ndim"]
+    grid = je.Grid((n,) * ndim, 1.0 / n)
+    cfg = je.Config(
+        grid,
+        boundaries=je.closed_box(ndim),
+        scalars=(je.ScalarField("smoke", diffuse=False),),
+        obstacles=(je.Obstacle("sphere", centre=OBSTACLE_CENTRE[:ndim], size=(OBSTACLE_RADIUS,)),),
+        advection=spec["advection"],
+        buoyancy_density="smoke",
+        pressure=je.PressureConfig(rtol=RTOL),
+    )
+    gravity = [0.0] * ndim
+    gravity[1] = -GRAVITY
+    params = je.make_params(
+        cfg,
+        gravity=gravity,
+        buoyancy_density=BUOYANCY_ALPHA,
+        sources={"smoke": jnp.asarray(source_mask(n, ndim))},
+    )
+    state = je.make_state(cfg, dt=DT)
+    return cfg, params, state
+
+
+def state_health(state) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    leaves = [x for x in jax.tree.leaves((state.u, state.scalars, state.pressure))]
+    finite = all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    return {
+        "pressure_iterations": int(state.pressure_iterations),
+        "pressure_residual": float(state.pressure_residual),
+        "cfl": round(float(state.cfl), 4),
+        "sim_time": round(float(state.t), 6),
+        "pressure_converged": bool(float(state.pressure_residual) <= RTOL),
+        "finite": finite and bool(np.all(np.asarray(state.nan_step) < 0)),
+        "smoke_integral": round(float(jnp.sum(state.scalars["smoke"])) / state.scalars["smoke"].size, 6),
+    }
+
+
+def run_jaxerode_smoke(spec, args) -> dict:
+    import jax
+
+    import jaxerode as je
+
+    cfg, params, state = jaxerode_setup(spec)
+    k = args.chunk
+    run = jax.jit(lambda s, p: je.rollout(s, p, cfg, k))
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(run(state, params))
+    compile_s = time.perf_counter() - t0
+    warm_chunks = max(1, -(-args.warmup // k))
+    for _ in range(warm_chunks - 1):
+        state = jax.block_until_ready(run(state, params))
+    times = []
+    for _ in range(max(1, -(-args.steps // k))):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(run(state, params))
+        times.append((time.perf_counter() - t0) * 1e3 / k)
+    out = {
+        "ms_per_step": round(statistics.median(times), 3),
+        "ms_per_step_min": round(min(times), 3),
+        "ms_per_step_max": round(max(times), 3),
+        "timed_steps": len(times) * k,
+        "warmup_steps": warm_chunks * k,
+        "chunk_steps": k,
+        "first_call_s": round(compile_s, 2),
+        "dtype": str(state.pressure.dtype),
+    }
+    out.update(state_health(state))
+    return out
+
+
+def run_jaxerode_grad(spec, args) -> dict:
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import jaxerode as je
+
+    cfg, params, state = jaxerode_setup(spec)
+    n = GRAD_STEPS
+
+    def forward(p, s):
+        return je.rollout(s, p, cfg, n)
+
+    def loss(p, smoke0, s):
+        s = eqx.tree_at(lambda st: st.scalars, s, {**s.scalars, "smoke": smoke0})
+        return jnp.sum(forward(p, s).scalars["smoke"])
+
+    fwd = jax.jit(forward)
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    t0 = time.perf_counter()
+    s = jax.block_until_ready(fwd(params, state))
+    fwd_compile = time.perf_counter() - t0
+    for _ in range(max(1, -(-args.warmup // n)) - 1):
+        s = jax.block_until_ready(fwd(params, s))
+    s0 = s  # the spun-up state both are timed from
+    smoke0 = s0.scalars["smoke"]
+    t0 = time.perf_counter()
+    g = jax.block_until_ready(grad(params, smoke0, s0))
+    grad_compile = time.perf_counter() - t0
+    f_times, g_times = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        s1 = jax.block_until_ready(fwd(params, s0))
+        f_times.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        g = jax.block_until_ready(grad(params, smoke0, s0))
+        g_times.append((time.perf_counter() - t0) * 1e3)
+    f_ms, g_ms = statistics.median(f_times), statistics.median(g_times)
+    g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
+    out = {
+        "forward_ms": round(f_ms, 2),
+        "grad_ms": round(g_ms, 2),
+        "grad_over_forward": round(g_ms / f_ms, 3),
+        "ms_per_step": round(f_ms / n, 3),
+        "grad_steps": n,
+        "repeats": args.repeats,
+        "warmup_steps": max(1, -(-args.warmup // n)) * n,
+        "first_call_s": round(fwd_compile + grad_compile, 2),
+        "dtype": str(s1.pressure.dtype),
+        "grad_finite": g_finite,
+        "d_loss_d_buoyancy": float(g[0].buoyancy_density),
+    }
+    out.update(state_health(s1))
+    return out
+
+
+# --- PhiFlow (the peer) -------------------------------------------------------------------------
+def peer_setup(spec):
+    """PhiFlow fields, obstacle and a ``step(velocity, smoke, pressure, alpha)`` function."""
+    import jax
+    import numpy as np
+    from phi.field import sample
+    from phi.jax import flow as pf
+
+    math = pf.math
+    math.set_global_precision(32)
+    n, ndim = spec["n"], spec["ndim"]
+    names = "xyz"[:ndim]
+    dom = dict(bounds=pf.Box(**{a: 1.0 for a in names}), **{a: n for a in names})
+    obstacle = pf.Obstacle(
+        pf.Sphere(**{a: c for a, c in zip(names, OBSTACLE_CENTRE)}, radius=OBSTACLE_RADIUS)
+    )
+    up = pf.vec(**{a: (1.0 if a == "y" else 0.0) for a in names})
+    velocity = pf.StaggeredGrid(0, pf.extrapolation.ZERO, **dom)
+    smoke = pf.CenteredGrid(0, pf.extrapolation.ZERO_GRADIENT, **dom)
+    pressure = pf.CenteredGrid(0, pf.extrapolation.ZERO_GRADIENT, **dom)
+    source = pf.CenteredGrid(
+        math.tensor(source_mask(n, ndim), pf.spatial(",".join(names))), pf.extrapolation.ZERO_GRADIENT, **dom
+    )
+    # Evaluate the cached sample points outside any trace: PhiFlow caches them on the (static)
+    # geometry, and a cache filled during jit tracing leaks a tracer into the next call.
+    for f in (velocity, smoke, pressure, source):
+        _ = f.points
+        _ = f.geometry.center
+
+    iterations = []
+
+    class CallbackTape(math.SolveTape):
+        """Records CG iterations of jitted solves through a host callback (SolveTape keeps tracers)."""
+
+        def _add(self, solve, trj, result):
+            its = result.iterations.native(result.iterations.shape)
+            conv = result.converged.native(result.converged.shape)
+            jax.debug.callback(
+                lambda i, c: iterations.append((int(np.max(np.asarray(i))), bool(np.all(np.asarray(c))))),
+                its,
+                conv,
+            )
+
+    def rk2(data, vel, dt, v0=None):
+        """Midpoint back-trace, as jaxerode's (PhiFlow ships euler and rk4)."""
+        if v0 is None:
+            v0 = sample(vel, data.geometry, at=data.sampled_at, boundary=data.boundary)
+        vm = sample(vel, data.points + 0.5 * dt * v0, at=data.sampled_at, boundary=data.boundary)
+        return data.points + dt * vm
+
+    def step(velocity, smoke, pressure, alpha, record=True):
+        smoke = pf.advect.semi_lagrangian(smoke, velocity, DT, integrator=rk2) + DT * source
+        buoyancy = (smoke * (-GRAVITY * alpha) * up).at(velocity)
+        velocity = pf.advect.semi_lagrangian(velocity, velocity, DT, integrator=rk2) + DT * buoyancy
+        solve = pf.Solve("CG", RTOL, 0, x0=pressure, max_iterations=10000, rank_deficiency=0)
+        if record:
+            with CallbackTape():
+                velocity, pressure = pf.fluid.make_incompressible(velocity, (obstacle,), solve)
+        else:
+            velocity, pressure = pf.fluid.make_incompressible(velocity, (obstacle,), solve)
+        return velocity, smoke, pressure
+
+    return pf, (velocity, smoke, pressure), step, iterations
+
+
+def peer_arrays(math, *values):
+    """The native arrays of PhiFlow fields or tensors."""
+    out = []
+    for v in values:
+        v = v if isinstance(v, math.Tensor) else v.values
+        ragged = v.shape.non_uniform_shape  # a staggered grid: one tensor per component
+        out.extend(t.native(t.shape) for t in (math.unstack(v, ragged) if ragged else [v]))
+    return out
+
+
+def peer_block(math, *fields):
+    import jax
+
+    jax.block_until_ready(peer_arrays(math, *fields))
+
+
+def peer_finite(math, *fields) -> bool:
+    import numpy as np
+
+    return all(bool(np.all(np.isfinite(np.asarray(a)))) for a in peer_arrays(math, *fields))
+
+
+def peer_versions() -> dict:
+    import phi
+    import phiml
+
+    return {"peer": "phiflow", "peer_version": phi.__version__, "peer_phiml_version": phiml.__version__}
+
+
+def run_peer_smoke(spec, args) -> dict:
+    import jax
+
+    pf, (velocity, smoke, pressure), step, iterations = peer_setup(spec)
+    math = pf.math
+    alpha = math.tensor(BUOYANCY_ALPHA)
+    jstep = math.jit_compile(lambda v, s, p, a: step(v, s, p, a))
+    times = []
+    compile_s = None
+    warm = max(1, -(-args.warmup // args.chunk)) * args.chunk
+    timed = max(1, -(-args.steps // args.chunk)) * args.chunk
+    for i in range(warm + timed):
+        t0 = time.perf_counter()
+        velocity, smoke, pressure = jstep(velocity, smoke, pressure, alpha)
+        peer_block(math, velocity, smoke, pressure)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        if i == 0:
+            compile_s = dt_ms / 1e3
+        if i >= warm:
+            times.append(dt_ms)
+    jax.effects_barrier()  # the iteration callbacks have run
+    chunks = chunk_means(times, args.chunk)
+    its, converged = iterations[-1] if iterations else (None, None)
+    import numpy as np
+
+    finite = peer_finite(math, velocity, smoke, pressure)
+    cfl = max(float(np.max(np.abs(np.asarray(a)))) for a in peer_arrays(math, velocity)) * DT * spec["n"]
+    (smoke_np,) = peer_arrays(math, smoke)
+    out = {
+        "peer_ms_per_step": round(statistics.median(chunks), 3),
+        "peer_ms_per_step_min": round(min(chunks), 3),
+        "peer_ms_per_step_max": round(max(chunks), 3),
+        "peer_ms_per_call_median": round(statistics.median(times), 3),
+        "peer_timing": "one jit_compile call per step, median over chunks",
+        "peer_pressure_iterations": its,
+        "peer_pressure_converged": converged,
+        "peer_cfl": round(cfl, 4),
+        "peer_finite": finite,
+        "peer_smoke_integral": round(float(np.mean(np.asarray(smoke_np))), 6),
+        "peer_first_call_s": round(compile_s, 2),
+        "peer_advection": "semi_lagrangian (rk2 back-trace)",
+        "peer_solve": f"Solve('CG', rel_tol={RTOL}, abs_tol=0, rank_deficiency=0, x0=last pressure)",
+    }
+    out.update(peer_versions())
+    return out
+
+
+def run_peer_grad(spec, args) -> dict:
+    pf, (velocity, smoke, pressure), step, _ = peer_setup(spec)
+    math = pf.math
+    alpha = math.tensor(BUOYANCY_ALPHA)
+    n = GRAD_STEPS
+    jstep = math.jit_compile(lambda v, s, p, a: step(v, s, p, a, record=False))
+    warm = max(1, -(-args.warmup // n)) * n
+    for _ in range(warm):  # spin up, one call per step
+        velocity, smoke, pressure = jstep(velocity, smoke, pressure, alpha)
+    peer_block(math, velocity, smoke, pressure)
+
+    def loss(smoke0, alpha, velocity, pressure):
+        v, s, p = velocity, smoke0, pressure
+        for _ in range(n):
+            v, s, p = step(v, s, p, alpha, record=False)
+        return math.sum(s.values)
+
+    fwd = math.jit_compile(loss)
+    grad = math.jit_compile(math.gradient(loss, wrt="smoke0,alpha", get_output=False))
+    t0 = time.perf_counter()
+    value = fwd(smoke, alpha, velocity, pressure)
+    float(value)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    g = grad(smoke, alpha, velocity, pressure)
+    peer_block(math, g[0])
+    compile_s += time.perf_counter() - t0
+    f_times, g_times = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        float(fwd(smoke, alpha, velocity, pressure))
+        f_times.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        g = grad(smoke, alpha, velocity, pressure)
+        peer_block(math, g[0])
+        float(g[1])
+        g_times.append((time.perf_counter() - t0) * 1e3)
+    f_ms, g_ms = statistics.median(f_times), statistics.median(g_times)
+    out = {
+        "peer_forward_ms": round(f_ms, 2),
+        "peer_grad_ms": round(g_ms, 2),
+        "peer_grad_over_forward": round(g_ms / f_ms, 3),
+        "peer_ms_per_step": round(f_ms / n, 3),
+        "peer_timing": f"the {n} steps unrolled in one jit_compile call, and its math.gradient",
+        "peer_grad_finite": peer_finite(math, g[0], g[1]),
+        "peer_first_call_s": round(compile_s, 2),
+        "peer_advection": "semi_lagrangian (rk2 back-trace)",
+        "peer_solve": f"Solve('CG', rel_tol={RTOL}, abs_tol=0, rank_deficiency=0, x0=last pressure)",
+    }
+    out.update(peer_versions())
+    return out
+
+
+# --- Driver -------------------------------------------------------------------------------------
+def child(args) -> None:
+    """Run one case (or its peer half) in this process and print its result."""
+    spec = CASES[args.case]
+    t0 = time.perf_counter()
+    try:
+        if args.peer_only:
+            result = (run_peer_grad if spec["kind"] == "grad" else run_peer_smoke)(spec, args)
+            result["peer_peak_rss_mb"] = peak_rss_mb()
+            result["peer_wall_s"] = round(time.perf_counter() - t0, 1)
+        else:
+            import jax
+
+            result = (run_jaxerode_grad if spec["kind"] == "grad" else run_jaxerode_smoke)(spec, args)
+            import jaxerode
+
+            result["peak_rss_mb"] = peak_rss_mb()
+            result["wall_s"] = round(time.perf_counter() - t0, 1)
+            result["jax_version"] = jax.__version__
+            result["jax_backend"] = jax.default_backend()
+            result["jaxerode_version"] = jaxerode.__version__
+    except Exception as err:  # noqa: BLE001  (reported as a result, so one broken case does not stop the run)
+        import traceback
+
+        traceback.print_exc()
+        result = {("peer_error" if args.peer_only else "error"): f"{type(err).__name__}: {err}"[:500]}
+    sys.stdout.flush()
+    print(RESULT_TAG + json.dumps(result), flush=True)
+
+
+def run_child(case: str, args, peer: bool, python: str) -> dict:
+    cmd = [
+        python,
+        os.path.abspath(__file__),
+        "--case",
+        case,
+        "--steps",
+        str(args.steps),
+        "--chunk",
+        str(args.chunk),
+    ]
+    cmd += ["--warmup", str(args.warmup), "--repeats", str(args.repeats)]
+    if peer:
+        cmd.append("--peer-only")
+    key = "peer_error" if peer else "error"
+    try:
+        proc = subprocess.run(
+            cmd, check=False, stdout=subprocess.PIPE, stderr=None, text=True, timeout=args.timeout
+        )
+    except subprocess.TimeoutExpired:
+        return {key: f"timed out after {args.timeout} s"}
+    result = None
+    for line in proc.stdout.splitlines():
+        if line.startswith(RESULT_TAG):
+            result = json.loads(line[len(RESULT_TAG) :])
+        elif line.strip():
+            log(f"  [{case}{' peer' if peer else ''}] {line}")
+    if result is None:
+        return {key: f"exited with code {proc.returncode} and no result"}
+    return result
+
+
+def peer_available(python: str) -> bool:
+    if python == sys.executable:
+        return importlib.util.find_spec("phi") is not None
+    probe = subprocess.run([python, "-c", "import phi.jax.flow"], check=False, capture_output=True)
+    return probe.returncode == 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--quick", action="store_true", help="the 128x128 cases, no PhiFlow gradient (under three minutes)"
+    )
+    p.add_argument("--cases", help="comma-separated case names (see --list)")
+    p.add_argument("--list", action="store_true", help="list the cases and exit")
+    p.add_argument("--steps", type=int, default=20, help="timed steps per case (default 20)")
+    p.add_argument("--chunk", type=int, default=4, help="steps per jitted chunk (default 4)")
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=40,
+        help="spin-up steps before timing, compilation included (default 40)",
+    )
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats of the gradient cases (default 5)")
+    p.add_argument("--no-peer", action="store_true", help="do not run PhiFlow even when it is importable")
+    p.add_argument(
+        "--peer-python", default=sys.executable, help="interpreter that runs PhiFlow (default: this one)"
+    )
+    p.add_argument("--timeout", type=float, default=1800, help="seconds allowed per case subprocess")
+    p.add_argument("--case", help=argparse.SUPPRESS)
+    p.add_argument("--peer-only", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.steps < 1 or args.chunk < 1 or args.warmup < 0 or args.repeats < 1:
+        p.error("--steps, --chunk and --repeats must be >= 1 and --warmup >= 0")
+
+    if args.list:
+        for name, spec in CASES.items():
+            print(name, json.dumps(spec))
+        return 0
+    if args.case:
+        if args.case not in CASES:
+            p.error(f"unknown case {args.case!r}")
+        child(args)
+        return 0
+
+    if args.cases:
+        names = [c.strip() for c in args.cases.split(",") if c.strip()]
+        unknown = [c for c in names if c not in CASES]
+        if unknown:
+            p.error(f"unknown cases {unknown}; known: {', '.join(CASES)}")
+    else:
+        names = [c for c, spec in CASES.items() if spec["quick"] or not args.quick]
+    want_peer = not args.no_peer and any(
+        CASES[c]["peer"] and (CASES[c]["peer_quick"] or not args.quick) for c in names
+    )
+    has_peer = want_peer and peer_available(args.peer_python)
+    if want_peer and not has_peer:
+        log(f"PhiFlow is not importable by {args.peer_python}: running jaxerode only")
+    machine = machine_info()
+    t_start = time.perf_counter()
+    for name in names:
+        spec = CASES[name]
+        log(f"[{time.perf_counter() - t_start:6.1f} s] {name} ...")
+        row = {"case": name, "shape": [spec["n"]] * spec["ndim"], "advection": spec["advection"]}
+        row["load_avg_1min_before"] = load_avg()  # the machine may be shared: timings are noisy
+        row.update(run_child(name, args, peer=False, python=sys.executable))
+        if spec["peer"] and has_peer and (spec["peer_quick"] or not args.quick):
+            log(f"[{time.perf_counter() - t_start:6.1f} s] {name} (PhiFlow) ...")
+            row.update(run_child(name, args, peer=True, python=args.peer_python))
+        if spec["kind"] == "grad":
+            row["target_grad_over_forward"] = spec["target"]
+            value = row.get("grad_over_forward")
+        else:
+            row["target_ms_per_step"] = spec["target"]
+            value = row.get("ms_per_step")
+            if "peer_ms_per_step" in row and value:
+                row["peer_over_jaxerode"] = round(row["peer_ms_per_step"] / value, 2)
+        row["meets_target"] = value is not None and value < spec["target"]
+        row["pressure_rtol"] = RTOL
+        row["machine"] = machine
+        print(json.dumps(row), flush=True)
+    log(f"[{time.perf_counter() - t_start:6.1f} s] done")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
