@@ -29,8 +29,9 @@ The peer is PhiFlow 3 (``pip install phiflow==3.4.0``, the ``bench`` extra) on i
 float32, semi-Lagrangian advection with a midpoint (RK2) back-trace like jaxerode's, buoyancy, and
 ``fluid.make_incompressible`` with ``Solve('CG', rel_tol=1e-5, abs_tol=0, rank_deficiency=0)``,
 warm-started from the last pressure, each step one call of a ``jit_compile``-d step function.
-Note PhiML's CG measures its relative tolerance against the *initial* residual (the warm start's),
-jaxerode's PCG against the right-hand side: PhiFlow's stopping test is the stricter one.
+Both solvers measure the relative tolerance against the *initial* residual, that of the warm start
+(jaxerode solves for the pressure increment from the last step's pressure, PhiML's CG starts from
+it), so the stopping tests are the same.
 
 Usage::
 

@@ -324,16 +324,10 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
     # 5x slower at 64^3).
     xp, disp = jax.lax.optimization_barrier((xp, list(disp)))
     disp = [jnp.clip(s, -1.0, 1.0) for s in disp]
-    hats = [(jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0)) for s in disp]
-    nb = neighbours(xp)
-    out = 0
-    for offs, v in nb.items():
-        w = 1
-        for a, o in enumerate(offs):
-            w = w * hats[a][o + 1]
-        out = out + w * v
+    out = _hat_interpolate(xp, disp)
     if not with_bounds:
         return out
+    nb = neighbours(xp)
     # The containing cell spans offsets {0, sign(s)} per axis (sign(0) = +1, as floor() does).
     ahead = [s >= 0 for s in disp]
     lo = hi = nb[(0,) * xp.ndim]
@@ -349,3 +343,59 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
         lo = jnp.where(inside, jnp.minimum(lo, v), lo)
         hi = jnp.where(inside, jnp.maximum(hi, v), hi)
     return out, lo, hi
+
+
+def _hats(s):
+    return (jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0))
+
+
+def _hat_slopes(s):
+    one, zero = jnp.ones_like(s), jnp.zeros_like(s)
+    return (jnp.where(s < 0, -one, zero), -jnp.sign(s), jnp.where(s > 0, one, zero))
+
+
+@jax.custom_jvp
+def _hat_interpolate(xp, disp):
+    hats = [_hats(s) for s in disp]
+    out = 0
+    for offs, v in neighbours(xp).items():
+        w = 1
+        for a, o in enumerate(offs):
+            w = w * hats[a][o + 1]
+        out = out + w * v
+    return out
+
+
+@_hat_interpolate.defjvp
+def _hat_interpolate_jvp(primals, tangents):
+    # Written out rather than traced: the same derivative, but as one weighted sum over the shifted
+    # tangent slices plus one slope per axis, which XLA compiles (and JAX transposes for reverse
+    # mode) into far fewer kernels than the derivative of the weight products.
+    xp, disp = primals
+    dxp, ddisp = tangents
+    hats = [_hats(s) for s in disp]
+    slopes = [_hat_slopes(s) for s in disp]
+    nb = neighbours(xp)
+    out = 0
+    grad = [0] * len(disp)
+    for offs, v in nb.items():
+        w = 1
+        for a, o in enumerate(offs):
+            w = w * hats[a][o + 1]
+        out = out + w * v
+        for a in range(len(disp)):
+            ga = slopes[a][offs[a] + 1]
+            for b, o in enumerate(offs):
+                if b != a:
+                    ga = ga * hats[b][o + 1]
+            grad[a] = grad[a] + ga * v
+    weights = {}
+    for offs in nb:
+        w = 1
+        for a, o in enumerate(offs):
+            w = w * hats[a][o + 1]
+        weights[offs] = w
+    dnb = neighbours(dxp)
+    d_out = sum(weights[offs] * dv for offs, dv in dnb.items())
+    d_out = d_out + sum(g * ds for g, ds in zip(grad, ddisp))
+    return out, d_out

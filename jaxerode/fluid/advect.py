@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 
 from ..boundary import Boundaries, pad_cells, pad_face
-from ..grid import Grid, faces_to_cells, sample, sample_displaced
+from ..grid import Grid, faces_to_cells, sample, sample_displaced, take
 
 SCHEMES = ("semi_lagrangian", "maccormack", "maccormack_unclamped")
 
@@ -73,15 +73,16 @@ def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
 
 
 def _pad_plain(x, grid: Grid):
-    """Ghosts for a trace velocity: wrap on periodic axes, copy the edge elsewhere."""
-    widths = [(1, 1)] * x.ndim
-    out = x
+    """Ghosts for a trace velocity: wrap on periodic axes, copy the edge elsewhere (concatenation:
+    its transpose is several times cheaper than that of ``jnp.pad``'s edge mode)."""
     for a in range(grid.ndim):
-        mode = "wrap" if grid.periodic[a] else "edge"
-        w = [(0, 0)] * x.ndim
-        w[a] = widths[a]
-        out = jnp.pad(out, w, mode=mode)
-    return out
+        n = x.shape[a]
+        if grid.periodic[a]:
+            lo, hi = take(x, a, n - 1, n), take(x, a, 0, 1)
+        else:
+            lo, hi = take(x, a, 0, 1), take(x, a, n - 1, n)
+        x = jnp.concatenate([lo, x, hi], axis=a)
+    return x
 
 
 def trace_displacement(vel, grid: Grid, dt):
