@@ -12,9 +12,9 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
+import jax.numpy as jnp
 
-import jaxerode as je  # noqa: E402
+import jaxerode as je
 
 grid = je.Grid((48, 48), 1.0 / 48)
 config = je.Config(

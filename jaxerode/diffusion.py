@@ -19,8 +19,8 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
 from .boundary import Boundaries, boundary_face_mask, pad_cells, pad_face
-from .grid import Grid, cell_gradient, divergence, laplacian
 from .fluid.pcg import solve_spd
+from .grid import Grid, cell_gradient, divergence, laplacian
 
 
 def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
@@ -58,7 +58,9 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
     return checkpoint_name(out, "linear_solve"), stats
 
 
-def diffuse_scalar(S, kappa_dt, grid: Grid, bcs: Boundaries, fractions, name="", theta=1.0, rtol=1e-6, max_steps=200):
+def diffuse_scalar(
+    S, kappa_dt, grid: Grid, bcs: Boundaries, fractions, name="", theta=1.0, rtol=1e-6, max_steps=200
+):
     """Diffuse a cell-centred scalar: ``div(f grad S)`` with face fluid fractions ``f`` (no flux
     through solids or walls; inflows hold their value). ``kappa_dt`` is kappa times dt (length^2)."""
 

@@ -101,9 +101,7 @@ class Grid:
         """
         shape = self.shape if axis is None else self.face_shape(axis)
         off = self.offsets(axis)
-        axes = [
-            self.origin[a] + (np.arange(shape[a]) + off[a]) * self.spacing[a] for a in range(self.ndim)
-        ]
+        axes = [self.origin[a] + (np.arange(shape[a]) + off[a]) * self.spacing[a] for a in range(self.ndim)]
         mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
         return jnp.asarray(mesh, dtype=dtype)
 
@@ -115,7 +113,7 @@ class Grid:
         """World coordinates of the faces normal to ``axis``, shape ``face_shape(axis) + (ndim,)``."""
         return self.coordinates(axis, dtype)
 
-    def coarsen(self) -> "Grid":
+    def coarsen(self) -> Grid:
         """The grid with half as many cells per axis (each coarse cell is 2^d fine cells)."""
         if any(n % 2 for n in self.shape):
             raise ValueError(f"cannot coarsen a grid of shape {self.shape}: every entry must be even")

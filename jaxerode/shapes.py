@@ -71,7 +71,9 @@ class Obstacle:
         ndim = len(self.centre)
         need = {"sphere": 1, "box": ndim, "cylinder": 2}[self.shape]
         if len(self.size) != need or any(not (s > 0 and math.isfinite(s)) for s in self.size):
-            raise ValueError(f"Obstacle.size of a {self.shape} must be {need} positive numbers, got {self.size!r}")
+            raise ValueError(
+                f"Obstacle.size of a {self.shape} must be {need} positive numbers, got {self.size!r}"
+            )
         if self.shape == "cylinder" and ndim != 3:
             raise ValueError("Obstacle.shape 'cylinder' needs 3D; use 'sphere' for a disc in 2D")
         vel = (0.0,) * ndim if self.velocity is None else tuple(float(v) for v in self.velocity)
@@ -79,7 +81,11 @@ class Obstacle:
             raise ValueError(f"Obstacle.velocity must have {ndim} entries, got {self.velocity!r}")
         object.__setattr__(self, "velocity", vel)
         w = self.angular_velocity
-        w = float(w) if ndim == 2 else tuple(float(v) for v in (w if not isinstance(w, (int, float)) else (0.0, 0.0, w)))
+        w = (
+            float(w)
+            if ndim == 2
+            else tuple(float(v) for v in (w if not isinstance(w, (int, float)) else (0.0, 0.0, w)))
+        )
         object.__setattr__(self, "angular_velocity", w)
 
     @property

@@ -139,7 +139,7 @@ class Params(eqx.Module):
     viscosity: Float[Array, ""]
     density: Float[Array, ""]
     kappa: dict[str, Float[Array, ""]]
-    sources: dict[str, Float[Array, "..."]]
+    sources: dict[str, Float[Array, ...]]
 
 
 class State(eqx.Module):
@@ -156,9 +156,9 @@ class State(eqx.Module):
             which it held a NaN or infinity, or -1.
     """
 
-    u: tuple[Float[Array, "..."], ...]
-    scalars: dict[str, Float[Array, "..."]]
-    pressure: Float[Array, "..."]
+    u: tuple[Float[Array, ...], ...]
+    scalars: dict[str, Float[Array, ...]]
+    pressure: Float[Array, ...]
     t: Float[Array, ""]
     dt: Float[Array, ""]
     step: Int[Array, ""]
@@ -343,7 +343,10 @@ def step(state: State, params: Params, config: Config) -> State:
     k = state.step + 1
     fields = (u, pressure) + tuple(scalars[n] for n in config.scalar_names)
     bad = jnp.stack(
-        [~functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(c)) for c in jax.tree.leaves(f)]) for f in fields]
+        [
+            ~functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(c)) for c in jax.tree.leaves(f)])
+            for f in fields
+        ]
     )
     nan_step = jnp.where((state.nan_step < 0) & bad, state.step, state.nan_step)
     return State(
@@ -365,7 +368,9 @@ def make_step(config: Config):
     return jax.jit(functools.partial(step, config=config))
 
 
-def rollout(state: State, params: Params, config: Config, n_steps: int, chunk: int | None = None, observe=None):
+def rollout(
+    state: State, params: Params, config: Config, n_steps: int, chunk: int | None = None, observe=None
+):
     """Take ``n_steps`` steps with ``lax.scan``, checkpointed every ``chunk`` steps.
 
     Reverse-mode memory grows with ``n_steps / chunk + chunk`` states instead of ``n_steps``: the

@@ -10,7 +10,7 @@ import pytest
 
 import jaxerode as je
 from jaxerode.boundary import fix_normal_velocity
-from jaxerode.fluid.pressure import flux_divergence, fluid_fractions, project
+from jaxerode.fluid.pressure import fluid_fractions, flux_divergence, project
 from jaxerode.world import obstacle_fields
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
@@ -24,7 +24,7 @@ NU = 0.1
 T_EFOLD = 1.0 / (4.0 * NU)  # one e-folding of the kinetic energy
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def taylor_green(n, cfl=0.5):
     g = je.Grid((n, n), 2 * np.pi / n, periodic=(True, True))
     cfg = je.Config(g, viscosity=True, viscosity_theta=0.5, advection="maccormack")
@@ -37,7 +37,7 @@ def taylor_green(n, cfl=0.5):
     out = jax.jit(lambda s: je.rollout(s, params, cfg, steps))(state)
     decay = np.exp(-2 * NU * T_EFOLD)
     err = max(float(jnp.max(jnp.abs(out.u[0] - decay * u0))), float(jnp.max(jnp.abs(out.u[1] - decay * v0))))
-    ke = lambda s: 0.5 * sum(float(jnp.mean(c**2)) for c in s.u)  # noqa: E731
+    ke = lambda s: 0.5 * sum(float(jnp.mean(c**2)) for c in s.u)
     return ke(out) / ke(state), err
 
 
@@ -89,7 +89,9 @@ PROJECTION_CASES = {
         ),
     ),
     "moving_lid_2d": dict(shape=(32, 32), lid=True),
-    "channel_2d": dict(shape=(48, 16), channel=True, obstacles=(je.Obstacle("sphere", (0.5, 0.17), (0.08,)),)),
+    "channel_2d": dict(
+        shape=(48, 16), channel=True, obstacles=(je.Obstacle("sphere", (0.5, 0.17), (0.08,)),)
+    ),
     "moving_obstacle_3d": dict(
         shape=(16, 16, 16),
         obstacles=(je.Obstacle("cylinder", (0.5, 0.5, 0.5), (0.2, 0.3), angular_velocity=(1.0, 0.0, 2.0)),),

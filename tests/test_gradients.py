@@ -13,7 +13,7 @@ import jaxerode as je
 STEPS = 10
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def smoke_problem(advection="maccormack_unclamped"):
     """Buoyant smoke and heat around a disc in a closed box, tight solver tolerances so that the
     finite differences see the derivative and not the solver's stopping rule."""
@@ -57,7 +57,7 @@ def smoke_problem(advection="maccormack_unclamped"):
 
 
 def _direction():
-    *_, (alpha, kappa, smoke0) = smoke_problem()
+    *_, (_, _, smoke0) = smoke_problem()
     # a perturbation of the initial smoke where there is smoke
     d = jax.random.normal(jax.random.PRNGKey(1), smoke0.shape) * smoke0
     return (jnp.asarray(0.7), jnp.asarray(1e-3), d)

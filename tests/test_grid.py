@@ -62,7 +62,6 @@ def test_stencils_second_order():
 
 def test_divergence_of_rigid_rotation_vanishes_and_layout_average_is_exact_for_linear_fields():
     g = je.Grid((12, 10, 8), 0.1)
-    bcs = je.closed_box(3)
     omega = jnp.array([0.3, -1.0, 2.0])
     u = tuple(jnp.cross(omega, g.face_centres(a) - 0.5)[..., a] for a in range(3))
     assert float(jnp.max(jnp.abs(divergence(u, g.spacing, g.periodic)))) < 1e-12

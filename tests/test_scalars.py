@@ -67,7 +67,9 @@ def test_no_flux_into_solids_and_sources_add_mass():
     dye = np.asarray(out.scalars["dye"])
     assert np.abs(dye[solid]).max() < 1e-12
     added = rate * (~solid).sum() * g.cell_volume * 1.0
-    np.testing.assert_allclose(dye.sum() * g.cell_volume, float(blob.sum()) * g.cell_volume + added, rtol=1e-9)
+    np.testing.assert_allclose(
+        dye.sum() * g.cell_volume, float(blob.sum()) * g.cell_volume + added, rtol=1e-9
+    )
 
 
 def test_inflow_carries_its_scalar_value_in():

@@ -32,9 +32,7 @@ def velocity_sampler(grid: Grid, bcs: Boundaries, u) -> Callable[[jnp.ndarray], 
     padded = [pad_face(ua, a, grid, bcs) for a, ua in enumerate(u)]
 
     def at(points):
-        return jnp.stack(
-            [sample(grid, up, grid.offsets(a), points) for a, up in enumerate(padded)], axis=-1
-        )
+        return jnp.stack([sample(grid, up, grid.offsets(a), points) for a, up in enumerate(padded)], axis=-1)
 
     return at
 
@@ -66,7 +64,9 @@ def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
         corners = 0
         for pick_a in (lo, hi):
             for pick_b in (lo, hi):
-                idx = tuple(pick_a[c] if c == axis else pick_b[c] if c == b else lo[c] for c in range(grid.ndim))
+                idx = tuple(
+                    pick_a[c] if c == axis else pick_b[c] if c == b else lo[c] for c in range(grid.ndim)
+                )
                 corners = corners + up[idx]
         out.append(0.25 * corners)
     return tuple(out)
@@ -129,7 +129,7 @@ def _advect(grid, q, pad, axis, u_flux, bcs, dt, scheme, order):
 def advect_cells(S, grid: Grid, bcs: Boundaries, u_flux, dt, scheme="maccormack", order=1, name=""):
     """Advect a cell-centred scalar ``S`` named ``name`` through the MAC velocity ``u_flux``
     (length/time) over ``dt`` (time)."""
-    pad = lambda v: pad_cells(v, grid, bcs, name)  # noqa: E731
+    pad = lambda v: pad_cells(v, grid, bcs, name)
     return _advect(grid, S, pad, None, u_flux, bcs, dt, scheme, order)
 
 
@@ -138,6 +138,6 @@ def advect_faces(u, grid: Grid, bcs: Boundaries, u_flux, dt, scheme="maccormack"
     self-advection when ``u_flux`` is ``u`` (or its blend with the solids' velocity)."""
     out = []
     for a, ua in enumerate(u):
-        pad = lambda v, a=a: pad_face(v, a, grid, bcs)  # noqa: E731
+        pad = lambda v, a=a: pad_face(v, a, grid, bcs)
         out.append(_advect(grid, ua, pad, a, u_flux, bcs, dt, scheme, order))
     return tuple(out)

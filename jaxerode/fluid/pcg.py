@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import lineax as lx
 from jax import lax
 
-
 # Safety factor of the attainable-accuracy floor (see PCG.compute).
 ATTAINABLE = 1.0
 

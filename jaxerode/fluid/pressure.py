@@ -29,7 +29,6 @@ from ..grid import Grid, cell_gradient, cells_to_faces, divergence
 from . import multigrid
 from .pcg import solve_spd
 
-
 # The absolute residual floor of the pressure solve, in units of eps |flux|_max / dx sqrt(N_fluid).
 # Measured on projected (divergence-free) fields in float32 at 128^2 and 64^3, CG stalls at
 # 1e-6 to 6e-6 of these units; a step's right-hand side is about 1e4 of them. The floor only matters
@@ -169,7 +168,7 @@ def project(
     if config.preconditioner == "multigrid":
         precond = multigrid.vcycle_preconditioner(grid, bcs, weights, fluid, config.smoothing)
     elif config.preconditioner == "jacobi":
-        precond = lambda r: r / diag  # noqa: E731
+        precond = lambda r: r / diag
     else:
         precond = None
     # An absolute floor: without it a right-hand side that is only roundoff (a flow already
@@ -197,7 +196,8 @@ def subtract_gradient(u, q, grid: Grid, bcs: Boundaries):
     """``u - grad q`` on the faces whose velocity the projection may change."""
     qp = pad_pressure(q, grid, bcs)
     return tuple(
-        ua - boundary_face_mask(grid, bcs, a, ua.dtype) * cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
+        ua
+        - boundary_face_mask(grid, bcs, a, ua.dtype) * cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
         for a, ua in enumerate(u)
     )
 
