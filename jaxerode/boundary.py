@@ -196,14 +196,13 @@ def pad_pressure(p: jnp.ndarray, grid: Grid, bcs: Boundaries) -> jnp.ndarray:
     return p
 
 
-def pad_face(ua: jnp.ndarray, axis: int, grid: Grid, bcs: Boundaries, homogeneous: bool = False):
+def pad_face(ua: jnp.ndarray, axis: int, grid: Grid, bcs: Boundaries):
     """Add a ghost layer to the MAC component ``ua`` (the ``axis`` component on its faces).
 
     Along its own axis the boundary face is already a value, and the ghost beyond it repeats it.
     Along a tangential axis: a no-slip wall mirrors about the wall velocity
     (``ghost = 2 u_wall - u``, the wall half a cell away), a slip wall or an open side copies, an
-    inflow has zero tangential velocity. ``homogeneous=True`` drops the wall velocity (the linear
-    part, for implicit solves).
+    inflow has zero tangential velocity.
     """
     for b in range(grid.ndim):
         n = ua.shape[b]
@@ -217,7 +216,7 @@ def pad_face(ua: jnp.ndarray, axis: int, grid: Grid, bcs: Boundaries, homogeneou
                 side = bcs[b][where]
                 edge = take(ua, b, inner, inner + 1)
                 if side.kind == "wall" and not side.slip:
-                    uw = 0.0 if homogeneous else wall_velocity(side, grid.ndim)[axis]
+                    uw = wall_velocity(side, grid.ndim)[axis]
                     ghosts.append(2.0 * uw - edge)
                 elif side.kind == "inflow":
                     ghosts.append(-edge)

@@ -86,10 +86,6 @@ class Grid:
         extra = 0 if self.periodic[axis] else 1
         return tuple(n + (extra if a == axis else 0) for a, n in enumerate(self.shape))
 
-    @property
-    def face_shapes(self) -> tuple[tuple[int, ...], ...]:
-        return tuple(self.face_shape(a) for a in range(self.ndim))
-
     def offsets(self, axis: int | None) -> tuple[float, ...]:
         """Per-axis index offset of a layout: 0.5 for cell centres, 0 along a face's own axis."""
         return tuple(0.0 if a == axis else 0.5 for a in range(self.ndim))
@@ -343,57 +339,43 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
     return out, lo, hi
 
 
-def _hats(s):
-    return (jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0))
+def _hat_weights(disp, slope_axis=None):
+    """Weights of the 3^d shifted copies for displacements ``disp``: products of one hat per axis,
+    or, with ``slope_axis``, the same product with that axis's hat replaced by its slope."""
+    hats = [(jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0)) for s in disp]
+    if slope_axis is not None:
+        s = disp[slope_axis]
+        one, zero = jnp.ones_like(s), jnp.zeros_like(s)
+        hats[slope_axis] = (jnp.where(s < 0, -one, zero), -jnp.sign(s), jnp.where(s > 0, one, zero))
+    out = {}
+    for offs in itertools.product((-1, 0, 1), repeat=len(disp)):
+        w = 1
+        for a, o in enumerate(offs):
+            w = w * hats[a][o + 1]
+        out[offs] = w
+    return out
 
 
-def _hat_slopes(s):
-    one, zero = jnp.ones_like(s), jnp.zeros_like(s)
-    return (jnp.where(s < 0, -one, zero), -jnp.sign(s), jnp.where(s > 0, one, zero))
+def _weighted_sum(weights, nb):
+    return sum(weights[offs] * v for offs, v in nb.items())
 
 
 @jax.custom_jvp
 def _hat_interpolate(xp, disp):
-    hats = [_hats(s) for s in disp]
-    out = 0
-    for offs, v in neighbours(xp).items():
-        w = 1
-        for a, o in enumerate(offs):
-            w = w * hats[a][o + 1]
-        out = out + w * v
-    return out
+    return _weighted_sum(_hat_weights(disp), neighbours(xp))
 
 
 @_hat_interpolate.defjvp
 def _hat_interpolate_jvp(primals, tangents):
     # Written out rather than traced: the same derivative, but as one weighted sum over the shifted
     # tangent slices plus one slope per axis, which XLA compiles (and JAX transposes for reverse
-    # mode) into far fewer kernels than the derivative of the weight products.
+    # mode) into far fewer kernels than the derivative of the weight products (measured: the
+    # gradient through 10 steps at 128^2 fell from 6.3 to 3.5-3.7 times the forward run).
     xp, disp = primals
     dxp, ddisp = tangents
-    hats = [_hats(s) for s in disp]
-    slopes = [_hat_slopes(s) for s in disp]
+    weights = _hat_weights(disp)
     nb = neighbours(xp)
-    out = 0
-    grad = [0] * len(disp)
-    for offs, v in nb.items():
-        w = 1
-        for a, o in enumerate(offs):
-            w = w * hats[a][o + 1]
-        out = out + w * v
-        for a in range(len(disp)):
-            ga = slopes[a][offs[a] + 1]
-            for b, o in enumerate(offs):
-                if b != a:
-                    ga = ga * hats[b][o + 1]
-            grad[a] = grad[a] + ga * v
-    weights = {}
-    for offs in nb:
-        w = 1
-        for a, o in enumerate(offs):
-            w = w * hats[a][o + 1]
-        weights[offs] = w
-    dnb = neighbours(dxp)
-    d_out = sum(weights[offs] * dv for offs, dv in dnb.items())
-    d_out = d_out + sum(g * ds for g, ds in zip(grad, ddisp))
-    return out, d_out
+    d_out = _weighted_sum(weights, neighbours(dxp))
+    for a, ds in enumerate(ddisp):
+        d_out = d_out + _weighted_sum(_hat_weights(disp, slope_axis=a), nb) * ds
+    return _weighted_sum(weights, nb), d_out

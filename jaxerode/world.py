@@ -288,11 +288,10 @@ def step(state: State, params: Params, config: Config) -> State:
     # Half of the last pressure gradient acts before advection and the projection supplies the
     # other half at the arrival point: the pressure then acts at both ends of each characteristic
     # (the trapezoidal rule), which removes the O(dt) splitting error of advect-then-project.
-    q_half = 0.5 * state.pressure * dt / params.density
     u = state.u
     if config.pressure_predictor:
-        u = subtract_gradient(u, q_half, g, bcs)
-        u = tuple(jnp.where(f > 0, ua, us) for ua, f, us in zip(u, fractions, u_solid))
+        q_half = 0.5 * state.pressure * dt / params.density
+        u = subtract_gradient(u, q_half, g, bcs, fractions, u_solid)
     u = advect_faces(u, g, bcs, flux_u, dt, config.advection, config.interpolation)
 
     # Sources.

@@ -105,25 +105,27 @@ def _advect(grid, q, pad, axis, u_flux, bcs, dt, scheme, order):
     """Advect the values ``q`` of one field on the layout ``axis``; ``pad`` adds its ghost layer."""
     if scheme not in SCHEMES:
         raise ValueError(f"advection scheme must be one of {SCHEMES}, got {scheme!r}")
-    clamp = scheme == "maccormack"
     if order == 1:
         vel = velocity_on_layout(u_flux, grid, bcs, axis)
-        out = sample_displaced(pad(q), trace_displacement(vel, grid, dt), with_bounds=clamp)
-        if scheme == "semi_lagrangian":
-            return out
-        fwd = out[0] if clamp else out
-        back = sample_displaced(pad(fwd), trace_displacement(vel, grid, -dt))
+
+        def transport(values, dt, with_bounds=False):
+            return sample_displaced(pad(values), trace_displacement(vel, grid, dt), with_bounds)
+
     else:
         offsets = grid.offsets(axis)
         points = grid.cell_centres(q.dtype) if axis is None else grid.face_centres(axis, q.dtype)
         velocity = velocity_sampler(grid, bcs, u_flux)
-        out = sample(grid, pad(q), offsets, backtrace(points, velocity, dt), order, with_bounds=clamp)
-        if scheme == "semi_lagrangian":
-            return out
-        fwd = out[0] if clamp else out
-        back = sample(grid, pad(fwd), offsets, backtrace(points, velocity, -dt), order)
-    corrected = fwd + 0.5 * (q - back)
-    return jnp.clip(corrected, out[1], out[2]) if clamp else corrected
+
+        def transport(values, dt, with_bounds=False):
+            return sample(grid, pad(values), offsets, backtrace(points, velocity, dt), order, with_bounds)
+
+    if scheme == "semi_lagrangian":
+        return transport(q, dt)
+    if scheme == "maccormack_unclamped":
+        fwd = transport(q, dt)
+        return fwd + 0.5 * (q - transport(fwd, -dt))
+    fwd, lo, hi = transport(q, dt, with_bounds=True)
+    return jnp.clip(fwd + 0.5 * (q - transport(fwd, -dt)), lo, hi)
 
 
 def advect_cells(S, grid: Grid, bcs: Boundaries, u_flux, dt, scheme="maccormack", order=1, name=""):

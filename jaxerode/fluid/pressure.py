@@ -31,8 +31,9 @@ from .pcg import solve_spd
 
 # The absolute residual floor of the pressure solve, in units of eps |flux|_max / dx sqrt(N_fluid).
 # Measured on projected (divergence-free) fields in float32 at 128^2 and 64^3, CG stalls at
-# 1e-6 to 6e-6 of these units; a step's right-hand side is about 1e4 of them. The floor only matters
-# when the right-hand side is itself roundoff (a flow at rest), where a relative test cannot pass.
+# 1e-6 to 6e-6 of these units. It guards right-hand sides that are themselves roundoff (a flow at
+# rest), where a relative test cannot pass; in the increment form of ``project`` it also ends some
+# smoke steps at 256^2 and 64^3 with relative residuals of 1.1e-5 to 2e-5 (benchmarks/fluid.py).
 ROUNDOFF_FLOOR = 1e-2
 
 
@@ -147,7 +148,7 @@ def project(
     # (eps ||A|| ||dq||) instead of that of the whole pressure, which in float32 at 256^2 stalled
     # the solve near a relative residual of 2e-4. The residual is then relative to the warm start's
     # initial residual, as PhiML measures it.
-    u_star = subtract_gradient(u_star, q0 * fluid, grid, bcs)
+    u_star = subtract_gradient(u_star, q0 * fluid, grid, bcs, fractions, u_solid)
     flux = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, u_star, u_solid))
     rhs = -divergence(flux, grid.spacing, grid.periodic) * fluid
     closed = is_closed(bcs) and dirichlet is None
@@ -187,19 +188,19 @@ def project(
     )
     # Named, so that a checkpointed rollout can keep it instead of solving again on the way back.
     dq = checkpoint_name(dq, "linear_solve")
-    u = subtract_gradient(u_star, dq * fluid, grid, bcs)
-    u = tuple(jnp.where(f > 0, ua, us) for ua, f, us in zip(u, fractions, u_solid))
+    u = subtract_gradient(u_star, dq * fluid, grid, bcs, fractions, u_solid)
     return u, (q0 + dq) * fluid, stats
 
 
-def subtract_gradient(u, q, grid: Grid, bcs: Boundaries):
-    """``u - grad q`` on the faces whose velocity the projection may change."""
+def subtract_gradient(u, q, grid: Grid, bcs: Boundaries, fractions, u_solid):
+    """``u - grad q`` on the faces whose velocity the projection may change; fully solid faces
+    (fluid fraction 0) take the solid's velocity ``u_solid``."""
     qp = pad_pressure(q, grid, bcs)
-    return tuple(
-        ua
-        - boundary_face_mask(grid, bcs, a, ua.dtype) * cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
-        for a, ua in enumerate(u)
-    )
+    out = []
+    for a, (ua, f, us) in enumerate(zip(u, fractions, u_solid)):
+        g = cell_gradient(qp, a, grid.spacing[a], grid.periodic[a])
+        out.append(jnp.where(f > 0, ua - boundary_face_mask(grid, bcs, a, ua.dtype) * g, us))
+    return tuple(out)
 
 
 def flux_divergence(u, grid: Grid, fractions, u_solid):
