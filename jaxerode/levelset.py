@@ -1,0 +1,281 @@
+"""Level sets: surface motion by a normal speed and a velocity (equation 2), and reinitialisation.
+
+A level set ``phi`` is a signed distance on a regular grid: negative inside the solid, positive
+outside (the paper's convention), in length units. Equation (2) moves the surface with a normal
+speed ``s``: ``phi_t + s |grad phi| = 0``; ``s > 0`` moves the surface outward (mass added), ``s < 0``
+inward (mass removed). An external velocity ``u`` adds ``u . grad phi``.
+
+Schemes (Osher and Fedkiw, *Level Set Methods and Dynamic Implicit Surfaces*, ch. 3, 6, 7):
+
+* one-sided derivatives by WENO5 (Jiang and Peng 2000; fifth order where smooth) or ENO2 (second
+  order, cheaper);
+* Godunov's upwind Hamiltonian for ``s |grad phi|`` and upwinding by the sign of each velocity
+  component for ``u . grad phi``;
+* TVD Runge-Kutta 3 in time (Shu and Osher 1988), stable for ``dt sum_a (|s| + |u_a|) / h_a <= 1``
+  (we default to a CFL number of 0.5).
+
+Reinitialisation restores ``|grad phi| = 1`` by the PDE ``phi_t + S(phi0) (|grad phi| - 1) = 0``
+with the Russo-Smereka (2000) sub-cell fix: cells next to the interface are driven towards the
+distance ``phi0 / |grad phi0|`` computed from the initial field, so the zero level stays put to
+sub-cell accuracy. It runs a fixed number of pseudo-time steps in a ``lax.scan``, so it jits and
+differentiates (forward and reverse). Fast marching, the paper's choice, does neither.
+
+All functions take one field; ``jax.vmap`` them over a stack of bodies. Spacings may be traced
+arrays (each body has its own). Outside the grid the field is extrapolated linearly.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+SCHEMES = ("weno5", "eno2")
+
+# WENO5 smoothness regulariser (units of gradient^2: a signed distance has |grad phi| = 1). A
+# constant, not Fedkiw's data-dependent max, so the scheme stays smooth for differentiation.
+_WENO_EPS = 1e-6
+
+
+def _pad_linear(phi, axis: int, width: int):
+    """Pad ``width`` ghost cells on both ends of ``axis`` by linear extrapolation."""
+    n = phi.shape[axis]
+    first = jax.lax.slice_in_dim(phi, 0, 1, axis=axis)
+    second = jax.lax.slice_in_dim(phi, 1, 2, axis=axis)
+    last = jax.lax.slice_in_dim(phi, n - 1, n, axis=axis)
+    before = jax.lax.slice_in_dim(phi, n - 2, n - 1, axis=axis)
+    k = jnp.arange(1, width + 1, dtype=phi.dtype)
+    shape = [1] * phi.ndim
+    shape[axis] = width
+    k = k.reshape(shape)
+    lo = first - jnp.flip(k, axis) * (second - first)
+    hi = last + k * (last - before)
+    return jnp.concatenate([lo, phi, hi], axis=axis)
+
+
+def _weno5(v1, v2, v3, v4, v5):
+    """Jiang-Peng WENO5 combination of five consecutive first differences."""
+    s1 = 13.0 / 12.0 * (v1 - 2 * v2 + v3) ** 2 + 0.25 * (v1 - 4 * v2 + 3 * v3) ** 2
+    s2 = 13.0 / 12.0 * (v2 - 2 * v3 + v4) ** 2 + 0.25 * (v2 - v4) ** 2
+    s3 = 13.0 / 12.0 * (v3 - 2 * v4 + v5) ** 2 + 0.25 * (3 * v3 - 4 * v4 + v5) ** 2
+    a1 = 0.1 / (_WENO_EPS + s1) ** 2
+    a2 = 0.6 / (_WENO_EPS + s2) ** 2
+    a3 = 0.3 / (_WENO_EPS + s3) ** 2
+    p1 = v1 / 3.0 - 7.0 / 6.0 * v2 + 11.0 / 6.0 * v3
+    p2 = -v2 / 6.0 + 5.0 / 6.0 * v3 + v4 / 3.0
+    p3 = v3 / 3.0 + 5.0 / 6.0 * v4 - v5 / 6.0
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+
+
+def _minabs(a, b):
+    return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
+
+
+def one_sided(phi, axis: int, h, scheme: str = "weno5"):
+    """Backward and forward derivatives ``(D^- phi, D^+ phi)`` along ``axis`` (units phi/length).
+
+    ``h`` is the spacing along ``axis`` (length). WENO5 is fifth order where ``phi`` is smooth;
+    ENO2 second order.
+    """
+    n = phi.shape[axis]
+    if scheme == "weno5":
+        p = _pad_linear(phi, axis, 3)
+        d = jnp.diff(p, axis=axis) / h  # d[j] = (p[j+1] - p[j]) / h, n + 5 entries
+        v = [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
+        # cell i of phi is p[i + 3]: D^-_i = d[i + 2], D^+_i = d[i + 3]
+        minus = _weno5(v[0], v[1], v[2], v[3], v[4])
+        plus = _weno5(v[5], v[4], v[3], v[2], v[1])
+        return minus, plus
+    if scheme == "eno2":
+        p = _pad_linear(phi, axis, 2)
+        d = jnp.diff(p, axis=axis) / h  # n + 3 entries; D^-_i = d[i + 1], D^+_i = d[i + 2]
+        dd = jnp.diff(d, axis=axis) / h  # second differences at p[j + 1]: cell i is dd[i + 1]
+        dm = jax.lax.slice_in_dim(d, 1, 1 + n, axis=axis)
+        dp = jax.lax.slice_in_dim(d, 2, 2 + n, axis=axis)
+        c_left = jax.lax.slice_in_dim(dd, 0, n, axis=axis)
+        c_mid = jax.lax.slice_in_dim(dd, 1, 1 + n, axis=axis)
+        c_right = jax.lax.slice_in_dim(dd, 2, 2 + n, axis=axis)
+        return dm + 0.5 * h * _minabs(c_left, c_mid), dp - 0.5 * h * _minabs(c_mid, c_right)
+    raise ValueError(f"level-set scheme must be one of {SCHEMES}, got {scheme!r}")
+
+
+def _safe_sqrt(x):
+    return jnp.sqrt(jnp.maximum(x, 1e-30))
+
+
+def godunov_norm(derivs, sign):
+    """Godunov's upwind ``|grad phi|`` for a front moving with a speed of the given sign.
+
+    ``derivs`` is a sequence of ``(D^-, D^+)`` per axis; ``sign > 0`` (outward motion) takes
+    ``max(max(D^-, 0)^2, min(D^+, 0)^2)`` per axis, ``sign < 0`` the mirror.
+    """
+    pos = 0.0
+    neg = 0.0
+    for dm, dp in derivs:
+        pos = pos + jnp.maximum(jnp.maximum(dm, 0.0) ** 2, jnp.minimum(dp, 0.0) ** 2)
+        neg = neg + jnp.maximum(jnp.minimum(dm, 0.0) ** 2, jnp.maximum(dp, 0.0) ** 2)
+    return jnp.where(sign > 0, _safe_sqrt(pos), _safe_sqrt(neg))
+
+
+def motion_rate(phi, spacing, speed=None, velocity=None, scheme: str = "weno5"):
+    """Right-hand side of equation (2): ``-(s |grad phi| + u . grad phi)`` (units phi/time).
+
+    Args:
+        phi: level set (length).
+        spacing: ``(d,)`` grid spacing per axis (length); may be traced.
+        speed: normal speed ``s`` (length/time), a scalar or a field like ``phi``; positive moves
+            the surface outward.
+        velocity: ``(d, *phi.shape)`` velocity (length/time) at the cells, or None.
+        scheme: ``"weno5"`` or ``"eno2"``.
+    """
+    spacing = jnp.asarray(spacing, phi.dtype)
+    derivs = [one_sided(phi, a, spacing[a], scheme) for a in range(phi.ndim)]
+    rate = jnp.zeros_like(phi)
+    if speed is not None:
+        speed = jnp.asarray(speed, phi.dtype)
+        rate = rate - speed * godunov_norm(derivs, speed)
+    if velocity is not None:
+        for a, (dm, dp) in enumerate(derivs):
+            ua = velocity[a]
+            rate = rate - ua * jnp.where(ua > 0, dm, dp)
+    return rate
+
+
+def rk3(rate_fn, phi, dt):
+    """One TVD Runge-Kutta 3 step (Shu-Osher) of ``phi_t = rate_fn(phi)``; third order in time."""
+    p1 = phi + dt * rate_fn(phi)
+    p2 = 0.75 * phi + 0.25 * (p1 + dt * rate_fn(p1))
+    return phi / 3.0 + 2.0 / 3.0 * (p2 + dt * rate_fn(p2))
+
+
+def cfl_rate(spacing, speed=None, velocity=None, dtype=None):
+    """``max over cells of sum_a (|s| + |u_a|) / h_a`` (1/time): ``dt`` times this is the CFL number."""
+    spacing = jnp.asarray(spacing, dtype)
+    total = 0.0
+    for a in range(spacing.shape[0]):
+        part = 0.0
+        if speed is not None:
+            part = part + jnp.abs(speed)
+        if velocity is not None:
+            part = part + jnp.abs(velocity[a])
+        total = total + jnp.asarray(part, dtype) / spacing[a]
+    return jnp.max(total)
+
+
+def substep_count(rate, dt, cfl: float, max_substeps: int):
+    """Substeps that keep ``dt / n * rate <= cfl``, clipped to ``[1, max_substeps]`` (traced int)."""
+    n = jnp.ceil(jax.lax.stop_gradient(rate * dt) / cfl)
+    return jnp.clip(n, 1, max_substeps).astype(jnp.int32)
+
+
+def advance(
+    phi,
+    dt,
+    spacing,
+    speed=None,
+    velocity=None,
+    scheme: str = "weno5",
+    cfl: float = 0.5,
+    max_substeps: int = 8,
+):
+    """Move ``phi`` over ``dt`` (time) by equation (2) with TVD-RK3 substeps under the CFL bound.
+
+    The substep count is chosen inside from the speeds (at most ``max_substeps``; the steps past
+    the count are skipped by ``lax.cond``), so one compiled function serves every speed, and the
+    scan keeps forward and reverse derivatives. Speeds and velocity are held over ``dt``.
+
+    Returns ``(phi, cfl_number)``: the new field and ``dt / n * rate``, which exceeds ``cfl`` only
+    when ``max_substeps`` was too few (the caller decides whether that is an error).
+    """
+    rate = cfl_rate(spacing, speed, velocity, phi.dtype)
+    n = substep_count(rate, dt, cfl, max_substeps)
+    sub = dt / n.astype(phi.dtype)
+
+    def rhs(p):
+        return motion_rate(p, spacing, speed, velocity, scheme)
+
+    def body(p, i):
+        p = jax.lax.cond(i < n, lambda q: rk3(rhs, q, sub), lambda q: q, p)
+        return p, None
+
+    phi, _ = jax.lax.scan(body, phi, jnp.arange(max_substeps, dtype=jnp.int32))
+    return phi, sub * rate
+
+
+def _neighbour_sign_change(phi0):
+    """Cells whose sign differs from a neighbour's along any axis (the interface cells)."""
+    near = jnp.zeros(phi0.shape, bool)
+    for a in range(phi0.ndim):
+        n = phi0.shape[a]
+        p = _pad_linear(phi0, a, 1)
+        left = jax.lax.slice_in_dim(p, 0, n, axis=a)
+        right = jax.lax.slice_in_dim(p, 2, n + 2, axis=a)
+        near = near | (left * phi0 <= 0) | (right * phi0 <= 0)
+    return near
+
+
+def _interface_distance(phi0, spacing):
+    """Russo-Smereka's sub-cell distance ``phi0 / |grad phi0|`` at cells next to the interface.
+
+    ``|grad phi0|`` is the larger of the central-difference norm and each one-sided difference
+    (both estimate it; the max keeps the distance within a cell where the central difference
+    cancels at a kink).
+    """
+    central = 0.0
+    one = jnp.zeros_like(phi0)
+    for a in range(phi0.ndim):
+        n = phi0.shape[a]
+        p = _pad_linear(phi0, a, 1)
+        left = jax.lax.slice_in_dim(p, 0, n, axis=a)
+        right = jax.lax.slice_in_dim(p, 2, n + 2, axis=a)
+        h = spacing[a]
+        central = central + ((right - left) / (2 * h)) ** 2
+        one = jnp.maximum(one, jnp.maximum(jnp.abs(right - phi0), jnp.abs(phi0 - left)) / h)
+    grad = jnp.maximum(_safe_sqrt(central), one)
+    return phi0 / jnp.maximum(grad, 1e-12)
+
+
+def reinitialise(phi0, spacing, iterations: int = 20, scheme: str = "weno5", dtau: float = 0.5):
+    """Restore a signed distance (``|grad phi| = 1``) keeping the zero level of ``phi0`` in place.
+
+    Solves ``phi_t + S(phi0) (|grad phi| - 1) = 0`` in pseudo-time with TVD-RK3, Godunov's
+    Hamiltonian and WENO5 (or ENO2) derivatives, and the Russo-Smereka sub-cell fix at the cells
+    next to the interface: there the update is ``-(S(phi0) |phi| - D) / h`` with ``D`` the distance
+    to the interface from ``phi0`` (second order; the interface moves by a small fraction of a cell).
+
+    Args:
+        phi0: the field to redistance (length).
+        spacing: ``(d,)`` spacing per axis (length).
+        iterations: pseudo-time steps (static); the distance is corrected out to about
+            ``iterations * dtau`` cells from the surface.
+        scheme: ``"weno5"`` or ``"eno2"``.
+        dtau: pseudo-time step in cells (CFL number; at most about 0.5 for RK3 with the fix).
+
+    Returns the redistanced field (length).
+    """
+    spacing = jnp.asarray(spacing, phi0.dtype)
+    h = jnp.min(spacing)
+    tau = dtau * h
+    sign = jnp.sign(phi0)
+    near = _neighbour_sign_change(phi0)
+    dist = _interface_distance(phi0, spacing)
+
+    def rhs(p):
+        derivs = [one_sided(p, a, spacing[a], scheme) for a in range(p.ndim)]
+        far = -sign * (godunov_norm(derivs, sign) - 1.0)
+        fix = -(sign * jnp.abs(p) - dist) / h
+        return jnp.where(near, fix, far)
+
+    def body(p, _):
+        return rk3(rhs, p, tau), None
+
+    phi, _ = jax.lax.scan(body, phi0, None, length=iterations)
+    return phi
+
+
+def gradient_norm(phi, spacing):
+    """``|grad phi|`` by central differences (one-sided at the grid's edges); dimensionless for a distance."""
+    spacing = jnp.asarray(spacing, phi.dtype)
+    total = 0.0
+    for a in range(phi.ndim):
+        total = total + jnp.gradient(phi, axis=a) ** 2 / spacing[a] ** 2
+    return jnp.sqrt(total)
