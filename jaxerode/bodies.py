@@ -23,6 +23,7 @@ the paper's surface error.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -32,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .frame import Frame
+from . import levelset
+from .frame import Frame, rotation_matrix
 
 # phi of an empty slot and of points far outside every body (world length units, large but finite
 # so that min-reductions and their derivatives stay finite).
@@ -372,3 +374,114 @@ def mass_properties(bodies: Bodies, method: str = "smooth", width: float = 1.0) 
         centre=jnp.where(act[:, None], c, 0.0),
         inertia=jnp.where(act[:, None, None], i, 0.0),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Inside the step: settings, rigid motion of the frames, surface motion, reinitialisation.
+
+
+@dataclasses.dataclass(frozen=True)
+class BodySettings:
+    """Static settings of the bodies in a simulation (part of :class:`~jaxerode.world.Config`).
+
+    Attributes:
+        capacity: slots in the stack (bodies beyond it need a new compilation).
+        shape: grid shape of every body (cells per axis).
+        scheme: level-set derivatives, ``"weno5"`` or ``"eno2"``.
+        cfl: level-set CFL number per substep (TVD-RK3), in (0, 1].
+        max_substeps: most level-set substeps per fluid step; a step that needs more reports its
+            CFL number in ``State.levelset_cfl`` (the outer loop stops with an error).
+        move_surfaces: move the level sets by the normal speeds each step (off: bodies are rigid
+            obstacles whose shape never changes, and no level-set work is done).
+        reinit_every: reinitialise every this many steps (0: never).
+        reinit_iterations: pseudo-time steps per reinitialisation.
+        rigid_motion: move each frame with its body's velocity and angular velocity.
+    """
+
+    capacity: int
+    shape: tuple[int, ...]
+    scheme: str = "weno5"
+    cfl: float = 0.5
+    max_substeps: int = 4
+    move_surfaces: bool = False
+    reinit_every: int = 10
+    reinit_iterations: int = 10
+    rigid_motion: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
+        if self.capacity < 1:
+            raise ValueError(f"BodySettings.capacity must be at least 1, got {self.capacity!r}")
+        if len(self.shape) not in (2, 3) or any(n < 4 for n in self.shape):
+            raise ValueError(f"BodySettings.shape must be 2 or 3 entries >= 4, got {self.shape!r}")
+        if self.scheme not in levelset.SCHEMES:
+            raise ValueError(f"BodySettings.scheme must be one of {levelset.SCHEMES}, got {self.scheme!r}")
+        if not 0 < self.cfl <= 1:
+            raise ValueError(f"BodySettings.cfl must be in (0, 1], got {self.cfl!r}")
+        for name in ("max_substeps", "reinit_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"BodySettings.{name} must be at least 1, got {getattr(self, name)!r}")
+        if self.reinit_every < 0:
+            raise ValueError(f"BodySettings.reinit_every must be >= 0, got {self.reinit_every!r}")
+
+
+def move_frames(bodies: Bodies, dt) -> Bodies:
+    """Carry each active frame along its rigid velocity for ``dt`` (time): translation by ``v dt``,
+    rotation by ``omega dt`` (exact for a constant angular velocity)."""
+    d = bodies.ndim
+    w = bodies.angular_velocity[:, 0] if d == 2 else bodies.angular_velocity
+    turn = jax.vmap(lambda r: rotation_matrix(r * dt, d))(w)
+    act = bodies.active
+    rot = jnp.where(act[:, None, None], turn @ bodies.frame.rotation, bodies.frame.rotation)
+    trans = jnp.where(act[:, None], bodies.frame.translation + dt * bodies.velocity, bodies.frame.translation)
+    return eqx.tree_at(lambda b: (b.frame.rotation, b.frame.translation), bodies, (rot, trans))
+
+
+def advance_surfaces(bodies: Bodies, speed, dt, settings: BodySettings, velocity=None):
+    """Move every active body's level set by its normal speed (equation 2) over ``dt`` (time).
+
+    ``speed`` is ``(capacity,)`` or ``(capacity, *shape)`` in world length/time (positive grows the
+    body); ``velocity`` optionally ``(capacity, d, *shape)`` in local axes and world length/time.
+    All bodies take the same number of TVD-RK3 substeps, the fewest that keep every body under
+    ``settings.cfl`` (at most ``settings.max_substeps``). Returns ``(bodies, cfl_number)``.
+    """
+    d = bodies.ndim
+    dtype = bodies.phi.dtype
+    scale = bodies.frame.scale.reshape((-1,) + (1,) * d)
+    speed = jnp.asarray(speed, dtype)
+    if speed.ndim == 0:
+        speed = jnp.broadcast_to(speed, (bodies.capacity,))
+    if speed.ndim == 1:
+        speed = speed.reshape((bodies.capacity,) + (1,) * d)
+    live = bodies.active.reshape((-1,) + (1,) * d)
+    speed = jnp.where(live, jnp.broadcast_to(speed, bodies.phi.shape), 0.0) / scale  # local units
+    vel = None if velocity is None else velocity / scale[:, None]
+    if vel is None:
+        rates = jax.vmap(lambda s, h: levelset.cfl_rate(h, s, None, dtype))(speed, bodies.spacing)
+    else:
+        rates = jax.vmap(lambda s, v, h: levelset.cfl_rate(h, s, v, dtype))(speed, vel, bodies.spacing)
+    rate = jnp.max(rates)
+    n = levelset.substep_count(rate, dt, settings.cfl, settings.max_substeps)
+    sub = dt / n.astype(bodies.phi.dtype)
+
+    def one(p, s, v, h):
+        return levelset.rk3(lambda q: levelset.motion_rate(q, h, s, v, settings.scheme), p, sub)
+
+    def body(phi, i):
+        def go(p):
+            if vel is None:
+                return jax.vmap(lambda a, s, h: one(a, s, None, h))(p, speed, bodies.spacing)
+            return jax.vmap(one)(p, speed, vel, bodies.spacing)
+
+        return jax.lax.cond(i < n, go, lambda p: p, phi), None
+
+    phi, _ = jax.lax.scan(body, bodies.phi, jnp.arange(settings.max_substeps, dtype=jnp.int32))
+    phi = jnp.where(bodies.active.reshape((-1,) + (1,) * d), phi, bodies.phi)
+    return eqx.tree_at(lambda b: b.phi, bodies, phi), sub * rate
+
+
+def reinitialise(bodies: Bodies, iterations: int, scheme: str = "weno5") -> Bodies:
+    """Reinitialise every active body's level set (see :func:`jaxerode.levelset.reinitialise`)."""
+    phi = jax.vmap(lambda p, h: levelset.reinitialise(p, h, iterations, scheme))(bodies.phi, bodies.spacing)
+    phi = jnp.where(bodies.active.reshape((-1,) + (1,) * bodies.ndim), phi, bodies.phi)
+    return eqx.tree_at(lambda b: b.phi, bodies, phi)

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from . import bodies as solid
 from . import boundary as bc
 from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_faces
@@ -66,6 +67,7 @@ class Config:
             (second order in time for the pressure splitting); off gives the classic first-order
             advect-then-project splitting.
         buoyancy_density, buoyancy_temperature: names of the fields that drive buoyancy, if any.
+        bodies: settings of the solid bodies (their level sets live in ``State.bodies``), or None.
     """
 
     grid: Grid
@@ -83,6 +85,7 @@ class Config:
     pressure_predictor: bool = True
     buoyancy_density: str | None = None
     buoyancy_temperature: str | None = None
+    bodies: solid.BodySettings | None = None
 
     def __post_init__(self):
         g = self.grid
@@ -112,6 +115,10 @@ class Config:
         for i, ob in enumerate(self.obstacles):
             if ob.ndim != g.ndim:
                 raise ValueError(f"Config.obstacles[{i}] is {ob.ndim}D but the grid is {g.ndim}D")
+        if self.bodies is not None and len(self.bodies.shape) != g.ndim:
+            raise ValueError(
+                f"Config.bodies.shape {self.bodies.shape} is {len(self.bodies.shape)}D but the grid is {g.ndim}D"
+            )
 
     @property
     def scalar_names(self) -> tuple[str, ...]:
@@ -130,6 +137,8 @@ class Params(eqx.Module):
         density: fluid density rho (mass/length^3), to report pressure in physical units.
         kappa: diffusion coefficient per field (length^2/time).
         sources: source rate per field, a cell field ([field]/time).
+        body_speed: ``(capacity,)`` normal speed of each body's surface (length/time; positive
+            grows it, equation 2), applied when ``Config.bodies.move_surfaces``.
     """
 
     gravity: Float[Array, " d"]
@@ -140,6 +149,7 @@ class Params(eqx.Module):
     density: Float[Array, ""]
     kappa: dict[str, Float[Array, ""]]
     sources: dict[str, Float[Array, ...]]
+    body_speed: Float[Array, " b"] | None = None
 
 
 class State(eqx.Module):
@@ -152,8 +162,10 @@ class State(eqx.Module):
         t: time (time). dt: the step (time). step: the steps taken.
         pressure_iterations, pressure_residual: PCG iterations and relative residual of the last step.
         cfl: ``max|u| dt / dx`` of the last step's velocity.
-        nan_step: per field (``"velocity"``, ``"pressure"``, then each scalar) the first step at
-            which it held a NaN or infinity, or -1.
+        nan_step: per field (``"velocity"``, ``"pressure"``, then each scalar, then ``"bodies"``
+            when there are bodies) the first step at which it held a NaN or infinity, or -1.
+        bodies: the solid bodies (level sets, densities, frames), or None.
+        levelset_cfl: the level-set CFL number of the last step's surface motion.
     """
 
     u: tuple[Float[Array, ...], ...]
@@ -166,11 +178,13 @@ class State(eqx.Module):
     pressure_residual: Float[Array, ""]
     cfl: Float[Array, ""]
     nan_step: Int[Array, " f"]
+    bodies: solid.Bodies | None = None
+    levelset_cfl: Float[Array, ""] | None = None
 
 
 def field_names(config: Config) -> tuple[str, ...]:
     """Names in the order of ``State.nan_step``."""
-    return ("velocity", "pressure") + config.scalar_names
+    return ("velocity", "pressure") + config.scalar_names + (("bodies",) if config.bodies else ())
 
 
 def make_params(config: Config, **values) -> Params:
@@ -198,17 +212,27 @@ def make_params(config: Config, **values) -> Params:
         density=1.0,
     )
     for k in values:
-        if k not in defaults:
+        if k not in defaults and k != "body_speed":
             raise ValueError(f"make_params: unknown parameter {k!r}; known: {sorted(defaults)}")
+    if config.bodies is not None:
+        defaults["body_speed"] = jnp.zeros(config.bodies.capacity, dtype)
+    elif "body_speed" in values:
+        raise ValueError("make_params: body_speed needs Config.bodies")
     defaults.update(values)
     defaults = {k: jnp.asarray(v, dtype) for k, v in defaults.items()}
+    if config.bodies is not None:
+        defaults["body_speed"] = jnp.broadcast_to(defaults["body_speed"], (config.bodies.capacity,))
     if defaults["gravity"].shape != (g.ndim,):
         raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
     return Params(kappa=kappa, sources=sources, **defaults)
 
 
-def make_state(config: Config, u=None, scalars=None, dt: float = 0.0, t: float = 0.0) -> State:
-    """A State at rest (or with the given MAC velocity and fields), time ``t`` and step ``dt``."""
+def make_state(
+    config: Config, u=None, scalars=None, dt: float = 0.0, t: float = 0.0, bodies: solid.Bodies | None = None
+) -> State:
+    """A State at rest (or with the given MAC velocity and fields), time ``t`` and step ``dt``;
+    ``bodies`` (a :class:`~jaxerode.bodies.Bodies` of the configured capacity and shape) when the
+    Config has bodies."""
     dtype = jnp.result_type(float)
     g = config.grid
     if u is None:
@@ -224,6 +248,17 @@ def make_state(config: Config, u=None, scalars=None, dt: float = 0.0, t: float =
             raise ValueError(f"make_state: field {n!r} is not one of {list(config.scalar_names)}")
         v = jnp.broadcast_to(jnp.asarray(v, dtype), g.shape)
         fields[n] = v
+    settings = config.bodies
+    if settings is None and bodies is not None:
+        raise ValueError("make_state: bodies given but Config.bodies is None")
+    if settings is not None:
+        bodies = solid.empty(settings.capacity, settings.shape, dtype) if bodies is None else bodies
+        if bodies.capacity != settings.capacity or bodies.shape != settings.shape:
+            raise ValueError(
+                f"make_state: bodies have capacity {bodies.capacity} and shape {bodies.shape}, "
+                f"Config.bodies says {settings.capacity} and {settings.shape}"
+            )
+        bodies = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, bodies)
     return State(
         u=u,
         scalars=fields,
@@ -235,24 +270,33 @@ def make_state(config: Config, u=None, scalars=None, dt: float = 0.0, t: float =
         pressure_residual=jnp.asarray(0.0, dtype),
         cfl=jnp.asarray(0.0, dtype),
         nan_step=jnp.full((len(field_names(config)),), -1, jnp.int32),
+        bodies=bodies,
+        levelset_cfl=None if settings is None else jnp.asarray(0.0, dtype),
     )
 
 
-def obstacle_fields(config: Config, t, dtype):
-    """Signed distance of the union of obstacles at cell centres (or None) and their MAC velocity."""
+def obstacle_fields(config: Config, t, dtype, bodies: solid.Bodies | None = None):
+    """Signed distance of the union of obstacles and bodies at cell centres (or None) and their
+    MAC velocity (each face takes the rigid velocity of the nearest solid, equation 6)."""
     g = config.grid
-    if not config.obstacles:
+    if not config.obstacles and bodies is None:
         return None, tuple(jnp.zeros(g.face_shape(a), dtype) for a in range(g.ndim))
-    x = g.cell_centres(dtype)
-    phi = functools.reduce(jnp.minimum, [ob.signed_distance(x, t) for ob in config.obstacles])
+
+    def distances(x):
+        parts = [ob.signed_distance(x, t)[None] for ob in config.obstacles]
+        if bodies is not None:
+            parts.append(solid.sample(bodies, x, "phi"))
+        return jnp.concatenate(parts)
+
+    phi = jnp.min(distances(g.cell_centres(dtype)), axis=0)
     u_solid = []
     for a in range(g.ndim):
         xf = g.face_centres(a, dtype)
-        # Each face takes the velocity of the nearest obstacle.
-        dists = jnp.stack([ob.signed_distance(xf, t) for ob in config.obstacles])
-        vels = jnp.stack([ob.velocity_at(xf, t)[..., a] for ob in config.obstacles])
-        nearest = jnp.argmin(dists, axis=0)
-        u_solid.append(jnp.take_along_axis(vels, nearest[None], axis=0)[0])
+        vels = [ob.velocity_at(xf, t)[..., a][None] for ob in config.obstacles]
+        if bodies is not None:
+            vels.append(solid.rigid_velocity(bodies, xf)[..., a])
+        nearest = jnp.argmin(distances(xf), axis=0)
+        u_solid.append(jnp.take_along_axis(jnp.concatenate(vels), nearest[None], axis=0)[0])
     return phi, tuple(u_solid)
 
 
@@ -273,8 +317,12 @@ def step(state: State, params: Params, config: Config) -> State:
     dtype = state.pressure.dtype
     t_new = state.t + dt
 
-    # Obstacles at the end of the step: the projection enforces the new boundary.
-    solid_phi, u_solid = obstacle_fields(config, t_new, dtype)
+    # Solids at the end of the step: the projection enforces the new boundary. Bodies move
+    # rigidly first (their shapes change after the fluid, below).
+    bodies = state.bodies
+    if bodies is not None and config.bodies.rigid_motion:
+        bodies = solid.move_frames(bodies, dt)
+    solid_phi, u_solid = obstacle_fields(config, t_new, dtype, bodies)
     fractions = fluid_fractions(g, bcs, solid_phi, dtype)
     flux_u = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, state.u, u_solid))
 
@@ -339,8 +387,23 @@ def step(state: State, params: Params, config: Config) -> State:
                 config.diffusion_rtol,
             )
 
+    # Surfaces of the bodies: equation (2) with the normal speeds, then reinitialisation.
+    levelset_cfl = state.levelset_cfl
+    settings = config.bodies
+    if bodies is not None and settings.move_surfaces:
+        bodies, levelset_cfl = solid.advance_surfaces(bodies, params.body_speed, dt, settings)
+        if settings.reinit_every:
+            bodies = jax.lax.cond(
+                (state.step + 1) % settings.reinit_every == 0,
+                lambda b: solid.reinitialise(b, settings.reinit_iterations, settings.scheme),
+                lambda b: b,
+                bodies,
+            )
+
     k = state.step + 1
     fields = (u, pressure) + tuple(scalars[n] for n in config.scalar_names)
+    if bodies is not None:
+        fields = fields + (bodies.phi,)
     bad = jnp.stack(
         [
             ~functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(c)) for c in jax.tree.leaves(f)])
@@ -359,6 +422,8 @@ def step(state: State, params: Params, config: Config) -> State:
         pressure_residual=pstats["residual"].astype(dtype),
         cfl=max_speed(state.u) * dt / g.min_spacing,
         nan_step=nan_step,
+        bodies=bodies,
+        levelset_cfl=levelset_cfl,
     )
 
 
