@@ -1,48 +1,150 @@
-"""Signed-distance primitives (negative inside, positive outside, length units) and rigid motion.
+"""Signed-distance primitives and constructive solid geometry (paper 4.1: each solid is a level set).
 
-The obstacles of the fluid use these now; the solid bodies build on them.
+Every primitive returns phi at points ``x`` of shape ``(..., d)``: negative inside, positive
+outside, in the length units of ``x``. The exact ones (``sphere``, ``box``, ``capsule``, ``cylinder``,
+``torus``, ``plane``) satisfy ``|grad phi| = 1`` away from their medial axes. All are jnp, jit-able
+and differentiable; norms use a guarded square root, so the derivative is finite (zero) at the one
+point where a distance to a point or an axis is zero.
+
+The CSG operators act on phi arrays of one shape (a body's grid, or the same points). Of exact
+distances, ``union`` is exact outside the solid and ``intersection`` inside it; elsewhere, and for
+``difference`` and ``smooth_union``, |phi| is a lower bound on the distance with the right sign,
+which is all a level set needs before it is reinitialised.
+
+The obstacles of the fluid (:class:`Obstacle`) use the same primitives.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax.numpy as jnp
 
+from .frame import rotation_matrix
+
 SHAPES = ("sphere", "box", "cylinder")
 
 
+def _norm(v):
+    """Euclidean norm over the last axis, with a zero (not NaN) derivative at the zero vector."""
+    s = jnp.sum(v * v, axis=-1)
+    pos = s > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
+
+
+def _vec(v, x):
+    return jnp.asarray(v, x.dtype)
+
+
 def sphere(x, centre, radius):
-    """Signed distance to a sphere (a disc in 2D)."""
-    return jnp.linalg.norm(x - jnp.asarray(centre, x.dtype), axis=-1) - radius
+    """Signed distance to a sphere (a disc in 2D) of ``radius`` about ``centre`` (length units)."""
+    return _norm(x - _vec(centre, x)) - radius
 
 
 def box(x, centre, half_size):
-    """Signed distance to an axis-aligned box with the given half extents (exact inside and out)."""
-    d = jnp.abs(x - jnp.asarray(centre, x.dtype)) - jnp.asarray(half_size, x.dtype)
-    outside = jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1)
+    """Signed distance to an axis-aligned box (a rectangle in 2D) with half extents ``half_size``.
+
+    Exact inside and out (length units).
+    """
+    d = jnp.abs(x - _vec(centre, x)) - _vec(half_size, x)
+    outside = _norm(jnp.maximum(d, 0.0))
     inside = jnp.minimum(jnp.max(d, axis=-1), 0.0)
     return outside + inside
 
 
 def cylinder(x, centre, radius, half_height):
-    """Signed distance to a cylinder along the local z axis (3D only)."""
-    p = x - jnp.asarray(centre, x.dtype)
-    d = jnp.stack([jnp.linalg.norm(p[..., :2], axis=-1) - radius, jnp.abs(p[..., 2]) - half_height], -1)
-    return jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
+    """Signed distance to a capped cylinder along the local z axis (3D only; length units)."""
+    if x.shape[-1] != 3:
+        raise ValueError(f"cylinder is 3D only: points must have 3 coordinates, got shape {x.shape}")
+    p = x - _vec(centre, x)
+    d = jnp.stack([_norm(p[..., :2]) - radius, jnp.abs(p[..., 2]) - half_height], -1)
+    return _norm(jnp.maximum(d, 0.0)) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
 
 
-def rotation_matrix(rotation, ndim):
-    """Rotation from an angle (2D, radians) or a rotation vector (3D, axis times angle in radians)."""
-    if ndim == 2:
-        c, s = jnp.cos(rotation), jnp.sin(rotation)
-        return jnp.array([[c, -s], [s, c]])
-    r = jnp.asarray(rotation)
-    angle = jnp.sqrt(jnp.sum(r * r) + 1e-30)
-    k = r / angle
-    kx = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * kx + (1.0 - jnp.cos(angle)) * (kx @ kx)
+def capsule(x, a, b, radius):
+    """Signed distance to a capsule: the points within ``radius`` of the segment from ``a`` to ``b``.
+
+    A stadium in 2D. ``a`` and ``b`` are the segment's endpoints, ``radius`` its thickness (length
+    units); ``a == b`` gives a sphere.
+    """
+    a, b = _vec(a, x), _vec(b, x)
+    ab = b - a
+    ap = x - a
+    den = jnp.sum(ab * ab)
+    # a degenerate segment (a == b) is its endpoint: t = 0, not 0/0
+    t = jnp.clip(jnp.sum(ap * ab, axis=-1) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
+    return _norm(ap - t[..., None] * ab) - radius
+
+
+def torus(x, centre, major_radius, minor_radius):
+    """Signed distance to a torus about the local z axis, its core circle in the local xy plane.
+
+    ``major_radius`` is the radius of the core circle, ``minor_radius`` that of the tube (length
+    units). 3D only.
+    """
+    if x.shape[-1] != 3:
+        raise ValueError(f"torus is 3D only: points must have 3 coordinates, got shape {x.shape}")
+    p = x - _vec(centre, x)
+    q = jnp.stack([_norm(p[..., :2]) - major_radius, p[..., 2]], -1)
+    return _norm(q) - minor_radius
+
+
+def plane(x, point, normal):
+    """Signed distance to the half-space below a plane: ``phi = (x - point) . n``, ``n = normal / |normal|``.
+
+    ``point`` lies on the plane, ``normal`` points out of the solid (up, for ground); any nonzero
+    length. A line in 2D. Length units.
+    """
+    n = _vec(normal, x)
+    n = n / jnp.sqrt(jnp.sum(n * n))
+    return jnp.sum((x - _vec(point, x)) * n, axis=-1)
+
+
+def ground(x, height, up_axis: int = 1):
+    """Signed distance to the ground: the half-space ``x[up_axis] < height`` (length units).
+
+    ``up_axis`` defaults to y, the axis gravity acts along in the scenes.
+    """
+    d = x.shape[-1]
+    if not -d <= up_axis < d:
+        raise ValueError(f"ground: up_axis must be an axis of {d}D points, got {up_axis!r}")
+    return x[..., up_axis] - height
+
+
+# ---------------------------------------------------------------------------------------------
+# Constructive solid geometry on phi arrays.
+
+
+def union(phi, *others):
+    """The solid occupied by any of the operands: pointwise minimum of their phi."""
+    return functools.reduce(jnp.minimum, others, phi)
+
+
+def intersection(phi, *others):
+    """The solid occupied by all of the operands: pointwise maximum of their phi."""
+    return functools.reduce(jnp.maximum, others, phi)
+
+
+def difference(a, b):
+    """Solid ``a`` with solid ``b`` carved out: ``max(a, -b)``."""
+    return jnp.maximum(a, -b)
+
+
+def smooth_union(a, b, radius):
+    """Union of two solids with the crease filled over a blend of width ``radius`` (length units).
+
+    The quadratic polynomial smooth minimum: with ``h = clip(1/2 + (b - a) / (2 radius), 0, 1)``,
+    ``phi = b + h (a - b) - radius h (1 - h)``. It equals ``min(a, b)`` where ``|a - b| >= radius``
+    and lies below it (by at most ``radius / 4``, at ``a == b``) inside the blend; it is C1.
+    """
+    h = jnp.clip(0.5 + 0.5 * (b - a) / radius, 0.0, 1.0)
+    return b + h * (a - b) - radius * h * (1.0 - h)
+
+
+# ---------------------------------------------------------------------------------------------
+# Obstacles of the fluid.
 
 
 @dataclasses.dataclass(frozen=True)
