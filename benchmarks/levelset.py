@@ -117,7 +117,6 @@ def timed(fn, repeats):
 def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from jaxerode import bodies, levelset, meshes
     from jaxerode.grid import Grid
@@ -166,7 +165,7 @@ def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
             run.mesh = meshes.marching_cubes(phi_np, grid)
 
         med, lo, hi = timed(run, repeats)
-        out.update(faces=int(len(run.mesh.faces)), watertight=bool(run.mesh.is_watertight))
+        out.update(faces=len(run.mesh.faces), watertight=bool(run.mesh.is_watertight))
     elif case == "mass_properties":
         b, _ = bodies.add_body(bodies.empty(1, shape, jnp.float32), phi_np, 1.0)
         f = jax.jit(bodies.mass_properties)
@@ -226,12 +225,14 @@ def main(argv=None) -> int:
             name = "x".join(map(str, shape))
             log(f"[levelset bench] {case} {name} ...")
             cmd = [sys.executable, __file__, "--case", case, "--shape", name, "--repeats", str(repeats)]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(TAG)]
             if proc.returncode or not lines:
                 failed += 1
                 log(proc.stderr[-2000:])
-                print(json.dumps({"case": case, "shape": list(shape), "error": proc.stderr[-300:]}), flush=True)
+                print(
+                    json.dumps({"case": case, "shape": list(shape), "error": proc.stderr[-300:]}), flush=True
+                )
                 continue
             print(lines[-1][len(TAG) :], flush=True)
     return 1 if failed else 0

@@ -55,8 +55,8 @@ class Bodies(eqx.Module):
         active: ``(capacity,)`` which slots hold a body.
     """
 
-    phi: Float[Array, "b *s"]
-    density: Float[Array, "b *s"]
+    phi: Float[Array, "b ..."]
+    density: Float[Array, "b ..."]
     spacing: Float[Array, "b d"]
     origin: Float[Array, "b d"]
     frame: Frame
@@ -120,7 +120,9 @@ def _pad_to(array, shape, spacing, name):
     if array.shape == tuple(shape):
         return array
     if array.ndim != len(shape) or any(a > s for a, s in zip(array.shape, shape)):
-        raise ValueError(f"body {name} has shape {array.shape}, which does not fit the stack's {tuple(shape)}")
+        raise ValueError(
+            f"body {name} has shape {array.shape}, which does not fit the stack's {tuple(shape)}"
+        )
     out = array
     for a, (n, m) in enumerate(zip(array.shape, shape)):
         if m == n:

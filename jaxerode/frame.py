@@ -34,9 +34,7 @@ def rotation_matrix(rotation, ndim: int) -> jnp.ndarray:
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
     b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / safe2)
     z = jnp.zeros((), r.dtype)
-    k = jnp.stack(
-        [jnp.stack([z, -r[2], r[1]]), jnp.stack([r[2], z, -r[0]]), jnp.stack([-r[1], r[0], z])]
-    )
+    k = jnp.stack([jnp.stack([z, -r[2], r[1]]), jnp.stack([r[2], z, -r[0]]), jnp.stack([-r[1], r[0], z])])
     return jnp.eye(3, dtype=r.dtype) + a * k + b * (k @ k)
 
 
@@ -56,9 +54,7 @@ class Frame(eqx.Module):
     @staticmethod
     def identity(ndim: int, dtype=None) -> Frame:
         """The frame whose local coordinates are world coordinates."""
-        return Frame(
-            jnp.eye(ndim, dtype=dtype), jnp.zeros(ndim, dtype=dtype), jnp.ones((), dtype=dtype)
-        )
+        return Frame(jnp.eye(ndim, dtype=dtype), jnp.zeros(ndim, dtype=dtype), jnp.ones((), dtype=dtype))
 
     @staticmethod
     def make(ndim: int, translation=None, rotation=None, scale=1.0, dtype=None) -> Frame:
@@ -66,7 +62,9 @@ class Frame(eqx.Module):
         t = jnp.zeros(ndim, dtype) if translation is None else jnp.asarray(translation, dtype)
         if t.shape != (ndim,):
             raise ValueError(f"Frame translation must have {ndim} entries, got shape {t.shape}")
-        rot = jnp.zeros(() if ndim == 2 else (3,), dtype) if rotation is None else jnp.asarray(rotation, dtype)
+        rot = (
+            jnp.zeros(() if ndim == 2 else (3,), dtype) if rotation is None else jnp.asarray(rotation, dtype)
+        )
         if rot.shape != (() if ndim == 2 else (3,)):
             raise ValueError(
                 f"Frame rotation must be {'an angle' if ndim == 2 else 'a 3-vector'}, got shape {rot.shape}"

@@ -141,10 +141,15 @@ def motion_rate(phi, spacing, speed=None, velocity=None, scheme: str = "weno5"):
 
 
 def rk3(rate_fn, phi, dt):
-    """One TVD Runge-Kutta 3 step (Shu-Osher) of ``phi_t = rate_fn(phi)``; third order in time."""
-    p1 = phi + dt * rate_fn(phi)
-    p2 = 0.75 * phi + 0.25 * (p1 + dt * rate_fn(p1))
-    return phi / 3.0 + 2.0 / 3.0 * (p2 + dt * rate_fn(p2))
+    """One TVD Runge-Kutta 3 step (Shu-Osher) of ``phi_t = rate_fn(phi)``; third order in time.
+
+    Written in increment form (``phi + dt (k1 + k2 + 4 k3) / 6``, the same scheme), so that where the
+    rate is zero ``phi`` is returned bit for bit: a region that does not move does not drift.
+    """
+    k1 = rate_fn(phi)
+    k2 = rate_fn(phi + dt * k1)
+    k3 = rate_fn(phi + 0.25 * dt * (k1 + k2))
+    return phi + dt / 6.0 * (k1 + k2 + 4.0 * k3)
 
 
 def cfl_rate(spacing, speed=None, velocity=None, dtype=None):

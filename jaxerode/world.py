@@ -28,6 +28,7 @@ from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, project, subtract_gradient
 from .grid import Grid, cells_to_faces
+from .phenomena import erosion as erosion_law
 from .shapes import Obstacle
 
 
@@ -68,6 +69,7 @@ class Config:
             advect-then-project splitting.
         buoyancy_density, buoyancy_temperature: names of the fields that drive buoyancy, if any.
         bodies: settings of the solid bodies (their level sets live in ``State.bodies``), or None.
+        erosion: erosion settings (paper 5.1; needs bodies; constants in ``Params.erosion``), or None.
     """
 
     grid: Grid
@@ -86,6 +88,7 @@ class Config:
     buoyancy_density: str | None = None
     buoyancy_temperature: str | None = None
     bodies: solid.BodySettings | None = None
+    erosion: erosion_law.ErosionConfig | None = None
 
     def __post_init__(self):
         g = self.grid
@@ -115,6 +118,8 @@ class Config:
         for i, ob in enumerate(self.obstacles):
             if ob.ndim != g.ndim:
                 raise ValueError(f"Config.obstacles[{i}] is {ob.ndim}D but the grid is {g.ndim}D")
+        if self.erosion is not None and self.bodies is None:
+            raise ValueError("Config.erosion needs Config.bodies (erosion acts on the bodies' surfaces)")
         if self.bodies is not None and len(self.bodies.shape) != g.ndim:
             raise ValueError(
                 f"Config.bodies.shape {self.bodies.shape} is {len(self.bodies.shape)}D but the grid is {g.ndim}D"
@@ -123,6 +128,11 @@ class Config:
     @property
     def scalar_names(self) -> tuple[str, ...]:
         return tuple(s.name for s in self.scalars)
+
+    @property
+    def moves_surfaces(self) -> bool:
+        """Whether the step moves the bodies' level sets (a normal speed or a phenomenon acts)."""
+        return self.bodies is not None and (self.bodies.move_surfaces or self.erosion is not None)
 
 
 class Params(eqx.Module):
@@ -139,6 +149,7 @@ class Params(eqx.Module):
         sources: source rate per field, a cell field ([field]/time).
         body_speed: ``(capacity,)`` normal speed of each body's surface (length/time; positive
             grows it, equation 2), applied when ``Config.bodies.move_surfaces``.
+        erosion: the erosion constants per body (paper 5.1), when ``Config.erosion``.
     """
 
     gravity: Float[Array, " d"]
@@ -150,6 +161,7 @@ class Params(eqx.Module):
     kappa: dict[str, Float[Array, ""]]
     sources: dict[str, Float[Array, ...]]
     body_speed: Float[Array, " b"] | None = None
+    erosion: erosion_law.ErosionParams | None = None
 
 
 class State(eqx.Module):
@@ -188,8 +200,10 @@ def field_names(config: Config) -> tuple[str, ...]:
 
 
 def make_params(config: Config, **values) -> Params:
-    """Params with defaults (no gravity, no buoyancy, nu = 0, rho = 1, kappa = 0, no sources),
-    overridden by ``values`` (``kappa`` and ``sources`` as dicts by field name)."""
+    """Params with defaults (no gravity, no buoyancy, nu = 0, rho = 1, kappa = 0, no sources, no
+    body speed), overridden by ``values`` (``kappa`` and ``sources`` as dicts by field name,
+    ``erosion`` as a dict of :func:`jaxerode.phenomena.erosion.make_params` arguments or an
+    ``ErosionParams``)."""
     dtype = jnp.result_type(float)
     g = config.grid
     names = config.scalar_names
@@ -211,9 +225,20 @@ def make_params(config: Config, **values) -> Params:
         viscosity=0.0,
         density=1.0,
     )
+    erosion = values.pop("erosion", None)
+    known = sorted(defaults) + ["body_speed", "erosion", "kappa", "sources"]
     for k in values:
         if k not in defaults and k != "body_speed":
-            raise ValueError(f"make_params: unknown parameter {k!r}; known: {sorted(defaults)}")
+            raise ValueError(f"make_params: unknown parameter {k!r}; known: {known}")
+    if config.erosion is not None:
+        if isinstance(erosion, erosion_law.ErosionParams):
+            erosion = jax.tree.map(lambda a: jnp.asarray(a, dtype), erosion)
+        else:
+            erosion = erosion_law.make_params(
+                config.bodies.capacity, config.bodies.shape, dtype=dtype, **(erosion or {})
+            )
+    elif erosion is not None:
+        raise ValueError("make_params: erosion needs Config.erosion")
     if config.bodies is not None:
         defaults["body_speed"] = jnp.zeros(config.bodies.capacity, dtype)
     elif "body_speed" in values:
@@ -224,7 +249,7 @@ def make_params(config: Config, **values) -> Params:
         defaults["body_speed"] = jnp.broadcast_to(defaults["body_speed"], (config.bodies.capacity,))
     if defaults["gravity"].shape != (g.ndim,):
         raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
-    return Params(kappa=kappa, sources=sources, **defaults)
+    return Params(kappa=kappa, sources=sources, erosion=erosion, **defaults)
 
 
 def make_state(
@@ -258,7 +283,9 @@ def make_state(
                 f"make_state: bodies have capacity {bodies.capacity} and shape {bodies.shape}, "
                 f"Config.bodies says {settings.capacity} and {settings.shape}"
             )
-        bodies = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, bodies)
+        bodies = jax.tree.map(
+            lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, bodies
+        )
     return State(
         u=u,
         scalars=fields,
@@ -390,8 +417,13 @@ def step(state: State, params: Params, config: Config) -> State:
     # Surfaces of the bodies: equation (2) with the normal speeds, then reinitialisation.
     levelset_cfl = state.levelset_cfl
     settings = config.bodies
-    if bodies is not None and settings.move_surfaces:
-        bodies, levelset_cfl = solid.advance_surfaces(bodies, params.body_speed, dt, settings)
+    if bodies is not None and config.moves_surfaces:
+        d = g.ndim
+        speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + (1,) * d), bodies.phi.shape)
+        if config.erosion is not None:
+            # erosion (5.1): the flow at the end of the step shears each surface
+            speed = speed + erosion_law.erosion_speed(bodies, u, g, bcs, params.erosion, config.erosion)
+        bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings)
         if settings.reinit_every:
             bodies = jax.lax.cond(
                 (state.step + 1) % settings.reinit_every == 0,

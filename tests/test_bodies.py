@@ -59,7 +59,7 @@ def _torus_case():
 
 
 CASES = {"sphere": _sphere, "box": _box_case, "torus": _torus_case}
-FRAME = dict(translation=[0.3, -0.2, 1.0], rotation=[0.3, 0.5, -0.2], scale=1.5)
+FRAME = {"translation": [0.3, -0.2, 1.0], "rotation": [0.3, 0.5, -0.2], "scale": 1.5}
 
 
 @functools.cache
@@ -181,8 +181,12 @@ def test_sampling_through_frames():
 
 def test_rigid_velocity_is_equation_6():
     bodies, i = B.add_body(
-        B.empty(1, (8, 8, 8)), np.ones((8, 8, 8)), 0.1, frame=Frame.make(3, [1.0, 0.0, 0.0]),
-        velocity=[0.5, 0.0, 0.0], angular_velocity=[0.0, 0.0, 2.0],
+        B.empty(1, (8, 8, 8)),
+        np.ones((8, 8, 8)),
+        0.1,
+        frame=Frame.make(3, [1.0, 0.0, 0.0]),
+        velocity=[0.5, 0.0, 0.0],
+        angular_velocity=[0.0, 0.0, 2.0],
     )
     v = B.rigid_velocity(bodies, jnp.array([[1.0, 1.0, 0.0]]))
     np.testing.assert_allclose(v[i, 0], [0.5 - 2.0, 0.0, 0.0])
@@ -210,15 +214,15 @@ def test_smaller_body_is_padded_as_a_distance():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(spacing=-1.0), "spacing"),
-        (dict(phi=np.full((4, 4, 4), np.nan)), "NaN"),
-        (dict(density=-2.0), "density"),
-        (dict(phi=np.zeros((12, 4, 4))), "does not fit"),
-        (dict(velocity=[1.0, 2.0]), "velocity"),
+        ({"spacing": -1.0}, "spacing"),
+        ({"phi": np.full((4, 4, 4), np.nan)}, "NaN"),
+        ({"density": -2.0}, "density"),
+        ({"phi": np.zeros((12, 4, 4))}, "does not fit"),
+        ({"velocity": [1.0, 2.0]}, "velocity"),
     ],
 )
 def test_add_body_rejects_bad_input(kwargs, match):
-    args = dict(phi=np.ones((4, 4, 4)), spacing=0.1)
+    args = {"phi": np.ones((4, 4, 4)), "spacing": 0.1}
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         B.add_body(B.empty(1, (8, 8, 8)), **args)

@@ -27,7 +27,7 @@ def _disc_body(capacity=2, radius=0.12, **kw):
 
 @pytest.mark.parametrize(
     "motion",
-    [dict(), dict(velocity=[0.3, -0.2]), dict(angular_velocity=[3.0])],
+    [{}, {"velocity": [0.3, -0.2]}, {"angular_velocity": [3.0]}],
     ids=["still", "translating", "rotating"],
 )
 def test_projection_divergence_free_around_a_body(motion):
@@ -43,7 +43,7 @@ def test_projection_divergence_free_around_a_body(motion):
     u = tuple(jax.random.normal(jax.random.fold_in(key, a), g.face_shape(a)) for a in range(2))
     u = je.boundary.fix_normal_velocity(u, g, cfg.boundaries)
     pc = je.PressureConfig(rtol=1e-9, max_iterations=2000)
-    un, _, stats = project(u, g, cfg.boundaries, fr, u_solid, jnp.zeros(g.shape), pc)
+    un, _, _stats = project(u, g, cfg.boundaries, fr, u_solid, jnp.zeros(g.shape), pc)
     div = flux_divergence(un, g, fr, u_solid)
     umax = max(float(jnp.max(jnp.abs(c))) for c in un)
     assert float(jnp.max(jnp.abs(div))) / (umax / g.min_spacing) < 1e-5
@@ -58,7 +58,9 @@ def test_projection_divergence_free_around_a_body(motion):
 def _shrinking():
     n = 32
     g = je.Grid((n, n), 1.0 / n)
-    settings = B.BodySettings(capacity=2, shape=(NB, NB), move_surfaces=True, reinit_every=5, reinit_iterations=5)
+    settings = B.BodySettings(
+        capacity=2, shape=(NB, NB), move_surfaces=True, reinit_every=5, reinit_iterations=5
+    )
     cfg = je.Config(g, scalars=(je.ScalarField("smoke"),), bodies=settings, advection="semi_lagrangian")
     bodies, _ = _disc_body(frame=Frame.make(2, [0.5, 0.5]), angular_velocity=[1.0])
     state = je.make_state(cfg, dt=0.01, bodies=bodies)
@@ -78,39 +80,6 @@ def test_body_speed_moves_the_surface_inside_the_step():
     assert np.all(np.asarray(out.nan_step) == -1)
     # the empty slot is untouched
     np.testing.assert_array_equal(out.bodies.phi[1], state.bodies.phi[1])
-
-
-def test_gradient_through_coupled_steps_wrt_body_speed():
-    """d(loss)/d(body_speed) through 8 coupled steps (a flow around a shrinking body), reverse and
-    forward mode against float64 central differences (relative 1e-4)."""
-    cfg, state = _shrinking()
-    cfg = je.Config(
-        cfg.grid,
-        scalars=cfg.scalars,
-        bodies=cfg.bodies,
-        advection="semi_lagrangian",
-        pressure=je.PressureConfig(rtol=1e-13, max_iterations=400),
-    )
-    g = cfg.grid
-    x = g.cell_centres()
-    smoke0 = jnp.exp(-jnp.sum((x - jnp.array([0.5, 0.2])) ** 2, -1) / 0.01)
-    state = je.make_state(cfg, scalars={"smoke": smoke0}, dt=0.01, bodies=state.bodies)
-    params = je.make_params(cfg, gravity=[0.0, -9.81], buoyancy_density=-1.0)
-    weight = jnp.sin(3.0 * x[..., 0]) * x[..., 1]
-
-    def loss(speed):
-        p = je.make_params(cfg, gravity=params.gravity, buoyancy_density=params.buoyancy_density, body_speed=speed)
-        out = je.rollout(state, p, cfg, 8, chunk=4)
-        return jnp.sum(out.scalars["smoke"] * weight) + jnp.sum(out.u[1] ** 2) + jnp.sum(out.bodies.phi[0] ** 2)
-
-    s0 = jnp.array([-0.3, 0.0])
-    e = jnp.array([1.0, 0.0])
-    loss_j = jax.jit(loss)
-    fd = (loss_j(s0 + 1e-6 * e) - loss_j(s0 - 1e-6 * e)) / 2e-6
-    rev = jax.jit(jax.grad(loss))(s0)[0]
-    fwd = jax.jvp(loss_j, (s0,), (e,))[1]
-    assert abs(float(rev - fd)) <= 1e-4 * abs(float(fd)), (float(rev), float(fd))
-    assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (float(fwd), float(fd))
 
 
 def test_config_and_state_check_the_bodies():

@@ -1,0 +1,175 @@
+"""Erosion, paper 5.1, equations (7)-(9): shear stress from the flow past each body's surface, and
+the Partheniades erosion rate as the inward normal speed of its level set.
+
+At every body cell near the surface (within ``band`` cells):
+
+* the outward normal ``n = grad phi / |grad phi|`` (body grid, central differences) in world axes;
+* the surface point ``x_s = x - phi n`` and the fluid velocity sampled a distance ``l`` outside it,
+  at ``x_s + l n`` (``l`` one fluid cell by default, as in the paper);
+* the relative velocity ``v_rel = u(x_s + l n) - (v0 + omega x (x_s - x0))`` (equation 6 for the
+  surface's own motion). By default only its tangential part counts (``shear="tangential"``): shear
+  is the rate of sliding parallel to the surface, and the normal part of a flow at ``l`` measures
+  flow into or away from the wall, not shear. ``shear="full"`` takes the whole vector, the paper's
+  literal reading;
+* the shear rate ``theta = |v_rel| / l`` (9), the shear stress ``tau = K theta^m`` (7), and the erosion
+  rate ``epsilon = k (tau - tau_c)^a`` for ``tau > tau_c``, else 0 (8).
+
+``epsilon`` (length/time) is the inward normal speed: equation (2) with ``s = -epsilon``. The kink at
+``tau = tau_c`` is exact by default; ``smooth > 0`` replaces ``max(tau - tau_c, 0)`` by a softplus of
+that width (stress units), which fitting may prefer.
+
+Units: velocities length/time, ``l`` length, ``theta`` 1/time, ``K`` stress time^m, ``tau`` and
+``tau_c`` stress, ``k`` (length/time) / stress^a.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .. import bodies as solid
+from ..boundary import Boundaries
+from ..fluid.advect import velocity_sampler
+from ..grid import Grid
+
+SHEAR = ("tangential", "full")
+
+
+@dataclasses.dataclass(frozen=True)
+class ErosionConfig:
+    """Static erosion settings.
+
+    Attributes:
+        shear: ``"tangential"`` (default) or ``"full"`` relative velocity in equation (9).
+        distance: ``l`` in fluid cells (the paper: one).
+        band: body cells either side of the surface where the speed is computed (0 elsewhere).
+        smooth: width of the softplus that replaces ``max(tau - tau_c, 0)`` (stress); 0 is exact.
+    """
+
+    shear: str = "tangential"
+    distance: float = 1.0
+    band: float = 3.0
+    smooth: float = 0.0
+
+    def __post_init__(self):
+        if self.shear not in SHEAR:
+            raise ValueError(f"ErosionConfig.shear must be one of {SHEAR}, got {self.shear!r}")
+        for name in ("distance", "band"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ErosionConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.smooth < 0:
+            raise ValueError(f"ErosionConfig.smooth must be >= 0, got {self.smooth!r}")
+
+
+class ErosionParams(eqx.Module):
+    """The erosion constants of each body (all differentiable).
+
+    Attributes:
+        k: ``(capacity,)`` erosion constant ((length/time) / stress^a); 0 for a body that does not erode.
+        tau_c: ``(capacity, *shape)`` critical shear stress map on each body grid (stress).
+        K: ``(capacity,)`` power-law consistency (stress time^m).
+        m: ``(capacity,)`` power-law index (1/2 in the paper).
+        a: ``(capacity,)`` Partheniades exponent (1 in the paper).
+    """
+
+    k: Float[Array, " b"]
+    tau_c: Float[Array, "b ..."]
+    K: Float[Array, " b"]
+    m: Float[Array, " b"]
+    a: Float[Array, " b"]
+
+
+def make_params(capacity: int, shape, k=0.0, tau_c=0.0, K=1.0, m=0.5, a=1.0, dtype=None) -> ErosionParams:
+    """ErosionParams broadcast to ``capacity`` bodies of grid ``shape`` (scalars, per body, or maps)."""
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    shape = tuple(shape)
+
+    def per_body(v, name):
+        v = jnp.asarray(v, dtype)
+        if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != capacity):
+            raise ValueError(f"erosion.{name} must be a number or {capacity} numbers, got shape {v.shape}")
+        return jnp.broadcast_to(v, (capacity,))
+
+    tc = jnp.asarray(tau_c, dtype)
+    if tc.ndim == 1:
+        tc = tc.reshape((-1,) + (1,) * len(shape))
+    try:
+        tc = jnp.broadcast_to(tc, (capacity,) + shape)
+    except ValueError:
+        raise ValueError(
+            f"erosion.tau_c must be a number, {capacity} numbers or maps of shape {shape}, got {tc.shape}"
+        ) from None
+    return ErosionParams(per_body(k, "k"), tc, per_body(K, "K"), per_body(m, "m"), per_body(a, "a"))
+
+
+def _normals(phi, spacing):
+    """Unit outward normal of one level set by central differences (local axes)."""
+    g = jnp.stack([jnp.gradient(phi, axis=a) / spacing[a] for a in range(phi.ndim)], -1)
+    return g / jnp.sqrt(jnp.sum(g * g, -1, keepdims=True) + 1e-30)
+
+
+def _power(x, p):
+    """``x^p`` for ``x >= 0`` with finite derivatives at 0 (where the result is 0)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.exp(p * jnp.log(jnp.where(pos, x, 1.0))), 0.0)
+
+
+def shear_stress(
+    bodies: solid.Bodies, u, grid: Grid, bcs: Boundaries, params: ErosionParams, config: ErosionConfig
+):
+    """Shear stress ``tau = K (|v_rel| / l)^m`` at every body cell (equations 7 and 9; stress units).
+
+    ``u`` is the fluid's MAC velocity (length/time) on ``grid``.
+    """
+    d = bodies.ndim
+    pad = (1,) * d
+    n_local = jax.vmap(_normals)(bodies.phi, bodies.spacing)
+    n = jnp.einsum("b...ij,b...j->b...i", bodies.frame.rotation.reshape((-1,) + pad + (d, d)), n_local)
+    x = bodies.world_points()
+    phi_w = bodies.phi * bodies.frame.scale.reshape((-1,) + pad)
+    surface = x - phi_w[..., None] * n
+    ell = config.distance * grid.min_spacing
+    v_fluid = velocity_sampler(grid, bcs, u)(surface + ell * n)
+    x0 = bodies.frame.translation.reshape((-1,) + pad + (d,))
+    v0 = bodies.velocity.reshape((-1,) + pad + (d,))
+    r = surface - x0
+    if d == 2:
+        w = bodies.angular_velocity.reshape((-1,) + pad)
+        v_solid = v0 + w[..., None] * jnp.stack([-r[..., 1], r[..., 0]], -1)
+    else:
+        v_solid = v0 + jnp.cross(bodies.angular_velocity.reshape((-1,) + pad + (3,)), r)
+    rel = v_fluid - v_solid
+    if config.shear == "tangential":
+        rel = rel - jnp.sum(rel * n, -1, keepdims=True) * n
+    theta = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-30) / ell
+    return params.K.reshape((-1,) + pad) * _power(theta, params.m.reshape((-1,) + pad))
+
+
+def erosion_rate(tau, params: ErosionParams, config: ErosionConfig):
+    """``epsilon = k (tau - tau_c)^a`` where ``tau > tau_c``, else 0 (equation 8; length/time)."""
+    pad = (1,) * (tau.ndim - 1)
+    excess = tau - params.tau_c
+    if config.smooth > 0:
+        excess = config.smooth * jax.nn.softplus(excess / config.smooth)
+    else:
+        excess = jnp.maximum(excess, 0.0)
+    return params.k.reshape((-1,) + pad) * _power(excess, params.a.reshape((-1,) + pad))
+
+
+def erosion_speed(
+    bodies: solid.Bodies, u, grid: Grid, bcs: Boundaries, params: ErosionParams, config: ErosionConfig
+):
+    """Normal speed ``-epsilon`` (world length/time) at every body cell within the band, 0 elsewhere
+    and in inactive slots: the speed argument of :func:`jaxerode.bodies.advance_surfaces`."""
+    tau = shear_stress(bodies, u, grid, bcs, params, config)
+    eps = erosion_rate(tau, params, config)
+    d = bodies.ndim
+    pad = (1,) * d
+    h = jnp.min(bodies.spacing, axis=1).reshape((-1,) + pad)
+    near = jnp.abs(bodies.phi) < config.band * h
+    live = bodies.active.reshape((-1,) + pad)
+    return jnp.where(near & live, -eps, 0.0)
