@@ -226,3 +226,25 @@ def test_add_body_rejects_bad_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         B.add_body(B.empty(1, (8, 8, 8)), **args)
+
+
+def test_mass_properties_of_a_loaded_mesh(tmp_path):
+    """A mesh written to STL, loaded back, turned into a signed distance on a 64^3 body grid:
+    volume and principal moments within 1% of trimesh's, centre of mass within a tenth of a cell."""
+    from jaxerode import meshes
+    from jaxerode.grid import Grid
+
+    mesh = trimesh.creation.capsule(height=0.8, radius=0.35, count=[64, 64])
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(0.4, [1.0, 1.0, 0.0]))
+    mesh.apply_translation([0.05, -0.03, 0.02])
+    path = tmp_path / "capsule.stl"
+    mesh.export(path)
+    loaded = meshes.load_mesh(str(path))
+    phi = meshes.mesh_to_sdf(loaded, Grid((N, N, N), H, tuple(ORIGIN)))
+    bodies, i = B.add_body(B.empty(1, (N, N, N)), phi, H, ORIGIN)
+    p = _properties("smooth")(bodies)
+    ref = loaded.mass_properties
+    assert abs(float(p.volume[i]) / ref["volume"] - 1) < 0.01
+    ours = np.sort(np.linalg.eigvalsh(np.asarray(p.inertia[i])))
+    np.testing.assert_allclose(ours, np.sort(np.linalg.eigvalsh(ref["inertia"])), rtol=0.01)
+    assert np.linalg.norm(np.asarray(p.centre[i]) - ref["center_mass"]) < 0.1 * H
