@@ -63,13 +63,13 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jaxerode`` command; returns (and as a script exits with) the status."""
     args = _parser().parse_args(argv)
     # Imported here so that ``--help`` and argument errors answer without loading JAX.
-    from .scene import SceneError, builtin_scenes, load_scene
+    from .scene import SceneError, builtin_description, builtin_scenes, load_scene
     from .simulate import SimulationError, run
 
     try:
         if args.command == "scenes":
             for name in builtin_scenes():
-                print(f"{name:12s} {load_scene(name).description}")
+                print(f"{name:12s} {builtin_description(name)}")
             return 0
         scene = load_scene(args.scene)
         if args.command == "check":

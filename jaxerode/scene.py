@@ -16,10 +16,13 @@ Conventions: lengths in the scene's length unit (metres by default), times in se
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import difflib
+import functools
 import hashlib
 import importlib.resources
+import itertools
 import json
 import math
 import os
@@ -28,11 +31,18 @@ import tomllib
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from . import bodies as solid
 from . import boundary as bc
+from . import density as density_fields
+from . import levelset
+from . import shapes as prim
 from .fluid.advect import SCHEMES
 from .fluid.pressure import PressureConfig
+from .frame import Frame, rotation_matrix
 from .grid import Grid
 from .shapes import SHAPES, Obstacle
 from .world import Config, Params, ScalarField, State, make_params, make_state
@@ -56,6 +66,8 @@ class _Ctx:
     source: str
     ndim: int | None = None
     fields: tuple[str, ...] = ()
+    base_dir: str = "."  # where the files a scene names (meshes, densities) are looked up
+    files: list = dataclasses.field(default_factory=list)  # the files read, for the fingerprint
 
     def fail(self, path: str, value: Any, message: str):
         raise SceneError(f"{self.source}: {path} = {_fmt(value)}: {message}")
@@ -282,6 +294,7 @@ RESERVED_NAMES = (
     "face_y",
     "face_z",
     "none",
+    "bodies",
 )
 SCHEMES_BY_NAME = {"backward_euler": 1.0, "crank_nicolson": 0.5}
 INTERPOLATION = {"linear": 1, "cubic": 3}
@@ -410,6 +423,240 @@ OUTPUT = {
     "projection": Key(string(("max", "mid")), "max"),
 }
 
+# Solid bodies ([solids], [[bodies]]): each body is a level set on a grid of its own (paper 4.1).
+
+MESH_FORMATS = ("obj", "ply", "stl", "glb")
+MASS_METHODS = ("smooth", "count")
+
+SOLIDS = {
+    "capacity": Key(integer(low=1)),
+    "scheme": Key(string(levelset.SCHEMES), "weno5"),
+    "cfl": Key(number(low=0.0, high=1.0, low_open=True), 0.5),
+    "max_substeps": Key(integer(low=1), 4),
+    "reinit_every": Key(integer(low=0), 10),
+    "reinit_iterations": Key(integer(low=1), 10),
+    "mass_properties": Key(string(MASS_METHODS), "smooth"),
+    "mesh_format": Key(string(MESH_FORMATS), "obj"),
+    "rigid_motion": Key(boolean(), True),
+}
+
+
+def _rotation(v, path, ctx):
+    """An angle (2D) or a rotation vector, axis times angle (3D), in radians."""
+    if ctx.ndim == 2:
+        if isinstance(v, list):
+            ctx.fail(path, v, "must be a number in 2D (an angle in radians, counter-clockwise)")
+        return ANY_NUMBER(v, path, ctx)
+    if not isinstance(v, list):
+        ctx.fail(
+            path, v, "must be an array of 3 numbers in 3D (a rotation vector: axis times angle in radians)"
+        )
+    return vector(ANY_NUMBER, 3)(v, path, ctx)
+
+
+SHAPE_TYPES = (
+    "sphere",
+    "box",
+    "cylinder",
+    "capsule",
+    "torus",
+    "plane",
+    "mesh",
+    "union",
+    "intersection",
+    "difference",
+    "smooth_union",
+)
+SHAPES_3D = ("cylinder", "torus", "mesh")
+CSG = ("union", "intersection", "difference", "smooth_union")
+# The keys each shape type takes (required, optional) besides type, centre, rotation and scale.
+SHAPE_USES = {
+    "sphere": (("radius",), ()),
+    "box": (("half_size",), ()),
+    "cylinder": (("radius", "half_height"), ()),
+    "capsule": (("a", "b", "radius"), ()),
+    "torus": (("major_radius", "minor_radius"), ()),
+    "plane": (("normal",), ()),
+    "mesh": (("file",), ("robust",)),
+    "union": (("shapes",), ()),
+    "intersection": (("shapes",), ()),
+    "difference": (("shapes",), ()),
+    "smooth_union": (("shapes", "radius"), ()),
+}
+_SHAPE_COMMON = ("type", "centre", "rotation", "scale")
+
+
+def _shape_list(v, path, ctx):
+    if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+        ctx.fail(path, v, f"must be an array of shape tables, got {_typename(v)}")
+    return tuple(_shape(x, f"{path}[{i}]", ctx) for i, x in enumerate(v))
+
+
+SHAPE = {
+    "type": Key(string(SHAPE_TYPES), _REQUIRED),
+    "centre": Key(vector(ANY_NUMBER)),
+    "rotation": Key(_rotation),
+    "scale": Key(POSITIVE, 1.0),
+    "radius": Key(POSITIVE),
+    "half_size": Key(vector(POSITIVE)),
+    "half_height": Key(POSITIVE),
+    "a": Key(vector(ANY_NUMBER)),
+    "b": Key(vector(ANY_NUMBER)),
+    "major_radius": Key(POSITIVE),
+    "minor_radius": Key(POSITIVE),
+    "normal": Key(vector(ANY_NUMBER)),
+    "file": Key(string()),
+    "robust": Key(boolean(), False),
+    "shapes": Key(_shape_list),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeNode:
+    """A parsed ``shape`` table: a primitive, a mesh or a CSG operation on ``children``, placed in
+    its parent's coordinates by ``x_parent = centre + scale * R(rotation) x``."""
+
+    type: str
+    path: str
+    centre: tuple[float, ...]
+    rotation: Any
+    scale: float
+    params: dict
+    children: tuple[ShapeNode, ...] = ()
+
+    def needs_reinit(self) -> bool:
+        """Whether the phi it gives is not a true distance (CSG, or a mesh signed by winding)."""
+        if self.type in CSG:
+            return True
+        if self.type == "mesh":
+            return bool(self.params["robust"])
+        return any(c.needs_reinit() for c in self.children)
+
+
+def _shape(raw, path, ctx) -> ShapeNode:
+    if not isinstance(raw, dict):
+        ctx.fail(
+            path, raw, f'must be a table such as {{ type = "sphere", radius = 0.1 }}, got {_typename(raw)}'
+        )
+    if "type" not in raw:
+        ctx.fail_key(f"{path}.type", f"missing (required; one of {', '.join(SHAPE_TYPES)})")
+    kind = SHAPE["type"].parse(raw["type"], f"{path}.type", ctx)
+    if kind in SHAPES_3D and ctx.ndim != 3:
+        hint = ' (use "sphere" or "box" in 2D)' if kind != "mesh" else ""
+        ctx.fail(f"{path}.type", kind, f"needs a 3D scene; the grid is 2D{hint}")
+    need, optional = SHAPE_USES[kind]
+    allowed = _SHAPE_COMMON + need + optional
+    for k, v in raw.items():
+        if k not in SHAPE:
+            ctx.fail(_join(path, k), v, f"unknown key{_suggest(k, allowed)} (known: {', '.join(allowed)})")
+        if k not in allowed:
+            ctx.fail(
+                _join(path, k),
+                v,
+                f'does not apply to type = "{kind}" (it takes {", ".join(need + optional)})',
+            )
+    t = read_table(raw, SHAPE, path, ctx)
+    for k in need:
+        if t[k] is None:
+            ctx.fail_key(_join(path, k), f'missing (type = "{kind}" needs {" and ".join(need)})')
+    zero = (0.0,) * ctx.ndim
+    if kind == "plane" and not any(t["normal"]):
+        ctx.fail(f"{path}.normal", list(t["normal"]), "must not be zero")
+    children = t["shapes"] or ()
+    least = 2 if kind in ("difference", "smooth_union") else 1
+    if kind in CSG and len(children) < least:
+        ctx.fail(f"{path}.shapes", raw["shapes"], f'type = "{kind}" needs at least {least} shapes')
+    params = {k: t[k] for k in need + optional if k != "shapes"}
+    if kind == "mesh":
+        params["path"] = _resolve_file(t["file"], f"{path}.file", ctx)
+    rotation = t["rotation"] if t["rotation"] is not None else (0.0 if ctx.ndim == 2 else (0.0, 0.0, 0.0))
+    return ShapeNode(kind, path, t["centre"] or zero, rotation, t["scale"], params, tuple(children))
+
+
+def _resolve_file(name, path, ctx) -> str:
+    """A file named by the scene, relative to the scene file's folder; it must exist."""
+    full = os.path.normpath(os.path.join(ctx.base_dir, os.path.expanduser(name)))
+    if not os.path.isfile(full):
+        ctx.fail(path, name, f"no such file ({full})")
+    ctx.files.append(full)
+    return full
+
+
+AXES = ("x", "y", "z")
+
+STRATA = {
+    "axis": Key(string(AXES), "y"),
+    "boundaries": Key(vector(ANY_NUMBER, length=None), _REQUIRED),
+    "densities": Key(vector(NONNEGATIVE, length=None), _REQUIRED),
+}
+DENSITY = {
+    "strata": Key(table(STRATA)),
+    "file": Key(string()),
+    "expression": Key(string()),
+}
+
+
+def _density(v, path, ctx):
+    """A number, or one of ``{strata = {...}}``, ``{file = "..."}``, ``{expression = "..."}``."""
+    if isinstance(v, dict):
+        t = read_table(v, DENSITY, path, ctx)
+        given = [k for k in DENSITY if t[k] is not None]
+        if len(given) != 1:
+            what = "none" if not given else " and ".join(given)
+            ctx.fail(path, v, f"give exactly one of strata, file and expression (got {what})")
+        kind = given[0]
+        if kind == "strata":
+            st = t["strata"]
+            a = AXES.index(st["axis"])
+            if a >= ctx.ndim:
+                ctx.fail(f"{path}.strata.axis", st["axis"], "is not an axis of the 2D scene")
+            b, d = st["boundaries"], st["densities"]
+            if any(hi <= lo for lo, hi in itertools.pairwise(b)):
+                ctx.fail(f"{path}.strata.boundaries", list(b), "must increase")
+            if len(d) != len(b) + 1:
+                ctx.fail(
+                    f"{path}.strata.densities",
+                    list(d),
+                    f"needs one more entry than strata.boundaries ({len(b) + 1} for {len(b)} boundaries), "
+                    f"got {len(d)}",
+                )
+            return ("strata", (a, b, d))
+        if kind == "file":
+            return ("file", (t["file"], _resolve_file(t["file"], f"{path}.file", ctx)))
+        return ("expression", t["expression"])
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        ctx.fail(
+            path,
+            v,
+            "must be a number or a table { strata = {...} }, { file = '...' } or "
+            f"{{ expression = '...' }}, got {_typename(v)}",
+        )
+    return ("constant", POSITIVE(v, path, ctx))
+
+
+def _body_name(v, path, ctx):
+    v = string()(v, path, ctx)
+    if not _NAME.match(v):
+        ctx.fail(path, v, "must be an identifier (letters, digits, _; not starting with a digit)")
+    return v
+
+
+BODY = {
+    "name": Key(_body_name),
+    "cells": Key(vector(integer(low=4)), _REQUIRED),
+    "spacing": Key(scalar_or_vector(POSITIVE)),
+    "size": Key(vector(POSITIVE)),
+    "origin": Key(vector(ANY_NUMBER)),
+    "position": Key(vector(ANY_NUMBER), _REQUIRED),
+    "rotation": Key(_rotation),
+    "scale": Key(POSITIVE, 1.0),
+    "velocity": Key(vector(ANY_NUMBER)),
+    "angular_velocity": Key(_rotation),
+    "speed": Key(ANY_NUMBER, 0.0),
+    "shape": Key(_shape, _REQUIRED),
+    "density": Key(_density, ("constant", 1.0)),
+}
+
 # The sections in the order they are read: the grid fixes the dimension every vector is checked
 # against, and the fields come before the sections that refer to them by name.
 TOP = {
@@ -421,6 +668,8 @@ TOP = {
     "boundaries": Key(lambda v, p, c: _boundaries(v, c), {}),  # its keys depend on the dimension
     "buoyancy": Key(table(BUOYANCY), {}),
     "obstacles": Key(tables(OBSTACLE), []),
+    "solids": Key(table(SOLIDS), {}),
+    "bodies": Key(tables(BODY), []),
     "output": Key(table(OUTPUT), {}),
 }
 
@@ -436,6 +685,11 @@ SECTIONS = {
     "fields.initial": INITIAL_REGION,
     "fields.sources": SOURCE_REGION,
     "obstacles": OBSTACLE,
+    "solids": SOLIDS,
+    "bodies": BODY,
+    "bodies.shape": SHAPE,
+    "bodies.density": DENSITY,
+    "bodies.density.strata": STRATA,
     "output": OUTPUT,
 }
 
@@ -462,6 +716,9 @@ class Output:
         colormap: ``inferno``, ``viridis``, ``gray`` or ``coolwarm``.
         preview_scale: pixels per cell of the preview.
         projection: 3D previews: ``max`` (maximum along z) or ``mid`` (the middle z slice).
+        mesh_format: 3D bodies: the format of the per-frame meshes (``obj``, ``ply``, ``stl``, ``glb``).
+        mass_properties: how the per-frame body volumes and masses are summed (``smooth`` or
+            ``count``, see :func:`jaxerode.bodies.mass_properties`).
     """
 
     preview: str | None
@@ -471,6 +728,8 @@ class Output:
     colormap: str
     preview_scale: int
     projection: str
+    mesh_format: str = "obj"
+    mass_properties: str = "smooth"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -487,7 +746,10 @@ class Scene:
         max_substeps: the most steps one frame may take before a run stops as unstable.
         output: the output settings.
         fingerprint: hash of the parts of the scene a checkpoint depends on (not time.frames,
-            [output], [scene]); ``resume`` refuses a checkpoint of a different scene.
+            [output], [scene]) and of the files it reads; ``resume`` refuses a checkpoint of a
+            different scene.
+        bodies: the ``[[bodies]]`` in order (names, stack slots, cells, speeds); their level sets
+            are in ``state.bodies``.
     """
 
     name: str
@@ -503,6 +765,7 @@ class Scene:
     max_substeps: int
     output: Output
     fingerprint: str
+    bodies: tuple[BodyInfo, ...] = ()
 
     @property
     def cfl(self) -> float:
@@ -516,9 +779,13 @@ class Scene:
         fields = ", ".join(self.config.scalar_names) or "none"
         step = f"dt {self.dt:g} s" if self.dt else f"adaptive dt (cfl {self.cfl:g})"
         n_ob = len(self.config.obstacles)
+        n_b = len(self.bodies)
+        solids = f"{n_ob} obstacle{'s' if n_ob != 1 else ''}"
+        if n_b:
+            solids += f", {n_b} bod{'ies' if n_b != 1 else 'y'} ({', '.join(b.name for b in self.bodies)})"
         return (
             f"{self.name}: {g.ndim}D {shape} cells (spacing {h}), fields: {fields}, "
-            f"{n_ob} obstacle{'s' if n_ob != 1 else ''}, {self.frames} frames x {self.frame_dt:g} s = "
+            f"{solids}, {self.frames} frames x {self.frame_dt:g} s = "
             f"{self.frames * self.frame_dt:g} s, {step}"
         )
 
@@ -556,15 +823,32 @@ def load_scene(path_or_name: str | os.PathLike) -> Scene:
         raise SceneError(f"{source}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: invalid TOML: {e}") from None
-    return parse_scene(raw, source=source)
+    base = os.path.dirname(os.path.abspath(text_path)) if source == text_path else _builtin_dir()
+    return parse_scene(raw, source=source, base_dir=base)
 
 
-def parse_scene(raw: dict, source: str = "<string>") -> Scene:
+def _builtin_dir() -> str:
+    return os.fspath(importlib.resources.files("jaxerode") / "scenes")
+
+
+def builtin_description(name: str) -> str:
+    """The ``scene.description`` of a built-in scene, read without building the scene."""
+    data = (importlib.resources.files("jaxerode") / "scenes" / f"{name}.toml").read_bytes()
+    raw = tomllib.loads(data.decode("utf-8"))
+    scene = raw.get("scene", {})
+    return scene.get("description", "") if isinstance(scene, dict) else ""
+
+
+def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:
     """Validate a scene given as a dict (parsed TOML) and build its Config, State and Params.
 
-    ``source`` names the scene in error messages. Raises :class:`SceneError`.
+    ``source`` names the scene in error messages. Files the scene names (meshes, densities) are
+    looked up relative to ``base_dir``: by default the folder of ``source`` when it is a file, else
+    the working directory. Raises :class:`SceneError`.
     """
-    ctx = _Ctx(source)
+    if base_dir is None:
+        base_dir = os.path.dirname(os.path.abspath(source)) if os.path.isfile(source) else os.getcwd()
+    ctx = _Ctx(source, base_dir=os.fspath(base_dir))
     if not isinstance(raw, dict):
         raise SceneError(f"{source}: a scene must be a table of sections, got {_typename(raw)}")
     for k, v in raw.items():
@@ -610,7 +894,8 @@ def parse_scene(raw: dict, source: str = "<string>") -> Scene:
             ctx.fail(f"fields[{i}].kappa", f["kappa"], "is positive but diffuse = false")
         scalars.append(ScalarField(f["name"], diffuse=diffuse, advect=f["advect"]))
     obstacles = tuple(_obstacle(ob, f"obstacles[{i}]", ctx) for i, ob in enumerate(top["obstacles"]))
-    output = _output(top["output"], grid, names, ctx)
+    built = _build_bodies(top["solids"], top["bodies"], raw, grid, ctx)
+    output = _output(top["output"], grid, names, ctx, bodies=bool(built.info), solids=top["solids"])
 
     if time["max_cfl"] < time["cfl"]:
         ctx.fail("time.max_cfl", time["max_cfl"], f"must be >= time.cfl = {time['cfl']:g}")
@@ -633,6 +918,7 @@ def parse_scene(raw: dict, source: str = "<string>") -> Scene:
             pressure_predictor=fluid["pressure_predictor"],
             buoyancy_density=buoy["density_field"],
             buoyancy_temperature=buoy["temperature_field"],
+            bodies=built.settings,
         )
     except ValueError as e:  # the checks above should catch everything first; never show a traceback
         raise SceneError(f"{source}: {e}") from None
@@ -650,6 +936,7 @@ def parse_scene(raw: dict, source: str = "<string>") -> Scene:
         density=fluid["density"],
         kappa={f["name"]: f["kappa"] for f in fields},
         sources={f["name"]: _sources(f, f"fields[{i}]", grid, ctx) for i, f in enumerate(fields)},
+        **({} if built.speed is None else {"body_speed": built.speed}),
     )
     u0 = None
     if fluid["initial_velocity"] is not None:
@@ -658,11 +945,12 @@ def parse_scene(raw: dict, source: str = "<string>") -> Scene:
         config,
         u=u0,
         scalars={f["name"]: _initial_field(f, f"fields[{i}]", grid, ctx) for i, f in enumerate(fields)},
+        bodies=built.stack,
     )
 
     dt = time["dt"]
     if dt is not None:
-        check_fixed_dt(source, dt, time["frame_dt"], config, state)
+        check_fixed_dt(source, dt, time["frame_dt"], config, state, params, built.info)
 
     name = top["scene"]["name"]
     if name is None:
@@ -680,7 +968,8 @@ def parse_scene(raw: dict, source: str = "<string>") -> Scene:
         max_cfl=time["max_cfl"],
         max_substeps=time["max_substeps"],
         output=output,
-        fingerprint=_fingerprint(raw),
+        fingerprint=_fingerprint(raw, ctx.files),
+        bodies=built.info,
     )
 
 
@@ -836,7 +1125,7 @@ def _sources(f, path, grid, ctx):
     return out
 
 
-def _output(t, grid: Grid, names, ctx) -> Output:
+def _output(t, grid: Grid, names, ctx, bodies: bool = False, solids=None) -> Output:
     previews = list(names) + ["pressure", "speed"] + (["vorticity"] if grid.ndim == 2 else []) + ["none"]
     preview = t["preview"]
     if preview is None:
@@ -844,7 +1133,7 @@ def _output(t, grid: Grid, names, ctx) -> Output:
     else:
         preview = string(previews)(preview, "output.preview", ctx)
         preview = None if preview == "none" else preview
-    allowed = list(names) + ["pressure", "velocity"]
+    allowed = list(names) + ["pressure", "velocity"] + (["bodies"] if bodies else [])
     fields = t["fields"]
     if fields is None:
         fields = tuple(allowed)
@@ -855,14 +1144,417 @@ def _output(t, grid: Grid, names, ctx) -> Output:
         ctx.fail("output.preview_range", list(rng), "needs low < high")
     cmap = t["colormap"] or ("coolwarm" if preview in ("pressure", "vorticity") else "inferno")
     scale = t["preview_scale"] or max(1, 512 // max(grid.shape[:2]))
-    return Output(preview, t["every"], tuple(dict.fromkeys(fields)), rng, cmap, scale, t["projection"])
+    solids = solids or {}
+    return Output(
+        preview,
+        t["every"],
+        tuple(dict.fromkeys(fields)),
+        rng,
+        cmap,
+        scale,
+        t["projection"],
+        mesh_format=solids.get("mesh_format") or "obj",
+        mass_properties=solids.get("mass_properties") or "smooth",
+    )
 
 
-def check_fixed_dt(source: str, dt: float, frame_dt: float, config: Config, state: State) -> None:
+# ---------------------------------------------------------------------------------------------
+# Solid bodies: [solids] and [[bodies]] -> BodySettings, a Bodies stack and the normal speeds.
+
+
+@dataclasses.dataclass(frozen=True)
+class BodyInfo:
+    """One ``[[bodies]]`` entry as the outer loop needs it.
+
+    Attributes:
+        name: the body's name (file names and summary keys).
+        slot: its index in the ``Bodies`` stack (``State.bodies``).
+        path: its key path in the scene (``bodies[0]``), for messages.
+        cells: its own grid's cells (the stack pads every body to the largest).
+        speed: its normal speed (world length/time; negative shrinks it).
+    """
+
+    name: str
+    slot: int
+    path: str
+    cells: tuple[int, ...]
+    speed: float
+
+
+@dataclasses.dataclass(frozen=True)
+class _BuiltBodies:
+    settings: solid.BodySettings | None = None
+    stack: solid.Bodies | None = None
+    speed: np.ndarray | None = None
+    info: tuple[BodyInfo, ...] = ()
+
+
+def _rotation_np(rotation, ndim) -> np.ndarray:
+    return np.asarray(rotation_matrix(np.asarray(rotation, np.float64), ndim), np.float64)
+
+
+def _cell_points(cells, spacing, origin) -> np.ndarray:
+    """Local coordinates of a body grid's cell centres, ``cells + (d,)``."""
+    axes = [o + (np.arange(n) + 0.5) * h for n, h, o in zip(cells, spacing, origin)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+
+
+def _primitive(node: ShapeNode, q):
+    """Signed distance of a primitive at points ``q`` in its own coordinates (jnp)."""
+    p, zero = node.params, jnp.zeros(q.shape[-1], q.dtype)
+    if node.type == "sphere":
+        return prim.sphere(q, zero, p["radius"])
+    if node.type == "box":
+        return prim.box(q, zero, p["half_size"])
+    if node.type == "cylinder":
+        return prim.cylinder(q, zero, p["radius"], p["half_height"])
+    if node.type == "capsule":
+        return prim.capsule(q, p["a"], p["b"], p["radius"])
+    if node.type == "torus":
+        return prim.torus(q, zero, p["major_radius"], p["minor_radius"])
+    if node.type == "plane":
+        return prim.plane(q, zero, p["normal"])
+    raise AssertionError(node.type)
+
+
+def _shape_phi(node: ShapeNode, points: np.ndarray, grid: Grid, chain: list, dtype, ctx) -> np.ndarray:
+    """phi of ``node`` at the body's local ``points`` (its cell centres, ``grid``), in local units.
+
+    ``chain`` holds the ``(centre, R, scale)`` of the node's ancestors, outermost first.
+    """
+    nd = points.shape[-1]
+    chain = chain + [(np.asarray(node.centre, np.float64), _rotation_np(node.rotation, nd), node.scale)]
+    total_scale = math.prod(s for _, _, s in chain)
+    if node.type in CSG:
+        phis = [jnp.asarray(_shape_phi(c, points, grid, chain, dtype, ctx), dtype) for c in node.children]
+        if node.type == "union":
+            out = prim.union(*phis)
+        elif node.type == "intersection":
+            out = prim.intersection(*phis)
+        elif node.type == "difference":
+            out = prim.difference(phis[0], prim.union(*phis[1:]))
+        else:
+            r = node.params["radius"] * total_scale
+            out = functools.reduce(lambda a, b: prim.smooth_union(a, b, r), phis)
+        return np.asarray(out, np.float64)
+    if node.type == "mesh":
+        return _mesh_phi(node, grid, chain, ctx)
+    q = points
+    for c, rot, s in chain:  # body-local -> the node's own coordinates
+        q = ((q - c) @ rot) / s
+    return total_scale * np.asarray(_primitive(node, jnp.asarray(q, dtype)), np.float64)
+
+
+def _mesh_phi(node: ShapeNode, grid: Grid, chain: list, ctx) -> np.ndarray:
+    from . import meshes  # trimesh: only when a scene has a mesh
+
+    where, name = f"{node.path}.file", node.params["file"]
+    try:
+        mesh = meshes.load_mesh(node.params["path"])
+    except ValueError as e:
+        ctx.fail(where, name, " ".join(str(e).removeprefix("load_mesh: ").split()))
+    v = np.asarray(mesh.vertices, np.float64)
+    for c, rot, s in reversed(chain):  # the mesh's coordinates -> body-local
+        v = c + s * v @ rot.T
+    mesh = mesh.copy()
+    mesh.vertices = v
+    try:
+        return np.asarray(meshes.mesh_to_sdf(mesh, grid, robust=node.params["robust"]), np.float64)
+    except ValueError as e:
+        msg = " ".join(str(e).removeprefix("mesh_to_sdf: ").split())
+        msg = msg.replace("pass robust=True", f"set {node.path}.robust = true")
+        ctx.fail(where, name, msg)
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "scheme"))
+def _reinitialise(phi, spacing, iterations, scheme):
+    return levelset.reinitialise(phi, spacing, iterations, scheme)
+
+
+def _reinit_iterations(cells) -> int:
+    """Pseudo-time steps of the one reinitialisation of a CSG body: the distance is corrected out to
+    about half the grid's width from the surface (at most 32 cells)."""
+    return min(max(cells), 64)
+
+
+_EXPR_FUNCTIONS = (
+    "sin",
+    "cos",
+    "tan",
+    "arcsin",
+    "arccos",
+    "arctan",
+    "arctan2",
+    "sinh",
+    "cosh",
+    "tanh",
+    "exp",
+    "log",
+    "log10",
+    "log2",
+    "sqrt",
+    "abs",
+    "floor",
+    "ceil",
+    "minimum",
+    "maximum",
+    "clip",
+    "hypot",
+    "sign",
+)
+_EXPR_CONSTANTS = {"pi": math.pi, "e": math.e}
+_EXPR_BINOPS = {
+    ast.Add: np.add,
+    ast.Sub: np.subtract,
+    ast.Mult: np.multiply,
+    ast.Div: np.divide,
+    ast.Pow: np.power,
+}
+_EXPR_MAX_LENGTH = 2000
+
+
+def evaluate_expression(text: str, variables: dict[str, np.ndarray], path: str = "expression", ctx=None):
+    """Evaluate a density expression such as ``"2000 + 500 * y"`` safely.
+
+    The text is parsed with :mod:`ast` and walked: only numbers, the ``variables`` (``x``, ``y``,
+    ``z``), ``pi``, ``e``, ``+ - * / **``, unary signs, parentheses and calls of the numpy functions
+    in ``_EXPR_FUNCTIONS`` are allowed; anything else (names, attributes, subscripts, comparisons,
+    keywords, strings) is a :class:`SceneError` naming ``path`` and the text. Nothing is ever passed
+    to ``eval``.
+    """
+    ctx = ctx or _Ctx("<expression>")
+    allowed = ", ".join(list(variables) + list(_EXPR_CONSTANTS))
+    if len(text) > _EXPR_MAX_LENGTH:
+        ctx.fail(path, text, f"is too long ({len(text)} characters, at most {_EXPR_MAX_LENGTH})")
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except SyntaxError as e:
+        ctx.fail(path, text, f"is not a valid expression ({e.msg} at column {e.offset})")
+    except (RecursionError, MemoryError, ValueError):
+        ctx.fail(path, text, "is not a valid expression (too deeply nested)")
+
+    def bad(node, what=None):
+        what = what or f"{type(node).__name__} {ast.unparse(node)!r}"
+        ctx.fail(
+            path,
+            text,
+            f"{what} is not allowed: use numbers, {allowed}, + - * / **, parentheses and the "
+            f"functions {', '.join(_EXPR_FUNCTIONS)}",
+        )
+
+    def ev(node):
+        if isinstance(node, ast.Expression):
+            return ev(node.body)
+        if isinstance(node, ast.Constant):
+            if type(node.value) in (int, float):
+                return np.float64(node.value)
+            bad(node, f"the constant {node.value!r}")
+        if isinstance(node, ast.Name):
+            if node.id in variables:
+                return variables[node.id]
+            if node.id in _EXPR_CONSTANTS:
+                return np.float64(_EXPR_CONSTANTS[node.id])
+            extra = " (the scene is 2D)" if node.id == "z" else ""
+            names = list(variables) + list(_EXPR_CONSTANTS) + list(_EXPR_FUNCTIONS)
+            ctx.fail(
+                path, text, f"unknown name {node.id!r}{extra}{_suggest(node.id, names)} (allowed: {allowed})"
+            )
+        if isinstance(node, ast.BinOp) and type(node.op) in _EXPR_BINOPS:
+            return _EXPR_BINOPS[type(node.op)](ev(node.left), ev(node.right))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            v = ev(node.operand)
+            return -v if isinstance(node.op, ast.USub) else +v
+        if isinstance(node, ast.Call):
+            if not isinstance(node.func, ast.Name) or node.func.id not in _EXPR_FUNCTIONS:
+                name = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
+                bad(node, f"the function {name!r}{_suggest(name, _EXPR_FUNCTIONS)}")
+            if node.keywords:
+                bad(node, "keyword arguments")
+            args = [ev(a) for a in node.args]
+            try:
+                return getattr(np, node.func.id)(*args)
+            except (TypeError, ValueError) as e:
+                ctx.fail(path, text, f"{node.func.id}(): {e}")
+        bad(node)
+
+    with np.errstate(all="ignore"):
+        try:
+            return ev(tree)
+        except RecursionError:
+            ctx.fail(path, text, "is not a valid expression (too deeply nested)")
+
+
+def _body_density(spec, grid: Grid, path, ctx) -> np.ndarray | float:
+    """The density of a body at its cells (mass / world volume), from its ``density`` spec, by
+    :mod:`jaxerode.density` on the body's own ``grid`` (local coordinates)."""
+    kind, value = spec
+    if kind == "constant":
+        return value
+    if kind == "strata":  # its densities and boundaries were checked when parsed
+        a, bounds, dens = value
+        return np.asarray(density_fields.strata(grid, a, bounds, dens), np.float64)
+    if kind == "file":
+        name, full = value
+        try:
+            return np.asarray(density_fields.from_file(full, grid), np.float64)
+        except ValueError as e:
+            msg = " ".join(str(e).removeprefix("density.from_file: ").split())
+            ctx.fail(f"{path}.file", name, msg.replace("expected the grid's shape", "the body's cells are"))
+    where = f"{path}.expression"
+
+    def fn(x):
+        x = np.asarray(x, np.float64)
+        variables = {AXES[a]: x[..., a] for a in range(grid.ndim)}
+        return np.asarray(evaluate_expression(value, variables, where, ctx), np.float64)
+
+    with np.errstate(all="ignore"):
+        rho = np.asarray(density_fields.from_function(grid, fn), np.float64)
+    if not np.all(np.isfinite(rho)):
+        ctx.fail(where, value, "gives NaN or infinite densities")
+    if np.any(rho < 0):
+        ctx.fail(where, value, f"gives negative densities (down to {float(rho.min()):g})")
+    return rho
+
+
+def _world_box(cells, spacing, origin, frame_np) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box of a body grid's box (the cells' outer faces)."""
+    rot, t, s = frame_np
+    lo = np.asarray(origin, np.float64)
+    ext = np.asarray(cells) * np.asarray(spacing)
+    corners = np.array(list(itertools.product(*[(0.0, e) for e in ext]))) + lo
+    world = s * corners @ rot.T + t
+    return world.min(0), world.max(0)
+
+
+def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
+    nd = grid.ndim
+    if not bodies_t:
+        if "solids" in raw:
+            ctx.fail("solids", raw["solids"], "there are no [[bodies]] for these settings")
+        return _BuiltBodies()
+    n = len(bodies_t)
+    capacity = solids_t["capacity"]
+    if capacity is None:
+        capacity = n
+    elif capacity < n:
+        ctx.fail("solids.capacity", capacity, f"must be at least the number of [[bodies]] ({n})")
+    names = []
+    for i, b in enumerate(bodies_t):
+        name = b["name"] or f"body{i}"
+        if name in names:
+            ctx.fail(f"bodies[{i}].name", name, f"duplicate body name (also bodies[{names.index(name)}])")
+        names.append(name)
+    if not solids_t["rigid_motion"]:
+        for i, b in enumerate(bodies_t):
+            for k in ("velocity", "angular_velocity"):
+                v = b[k]
+                if v is not None and np.any(np.asarray(v) != 0):
+                    ctx.fail(
+                        f"bodies[{i}].{k}",
+                        list(v) if isinstance(v, tuple) else v,
+                        "needs solids.rigid_motion = true",
+                    )
+    shape = tuple(max(b["cells"][a] for b in bodies_t) for a in range(nd))
+    speeds = [b["speed"] for b in bodies_t]
+    settings = solid.BodySettings(
+        capacity=capacity,
+        shape=shape,
+        scheme=solids_t["scheme"],
+        cfl=solids_t["cfl"],
+        max_substeps=solids_t["max_substeps"],
+        move_surfaces=any(s != 0 for s in speeds),
+        reinit_every=solids_t["reinit_every"],
+        reinit_iterations=solids_t["reinit_iterations"],
+        rigid_motion=solids_t["rigid_motion"],
+    )
+    dtype = jnp.result_type(float)
+    stack = solid.empty(capacity, shape, dtype)
+    speed = np.zeros(capacity)
+    info = []
+    dom_lo = np.asarray(grid.origin)
+    dom_hi = dom_lo + np.asarray(grid.size)
+    for i, b in enumerate(bodies_t):
+        path = f"bodies[{i}]"
+        cells = b["cells"]
+        if b["size"] is not None and b["spacing"] is not None:
+            ctx.fail(
+                f"{path}.spacing", list(b["spacing"]), f"give either {path}.size or {path}.spacing, not both"
+            )
+        if b["size"] is not None:
+            spacing = tuple(s / c for s, c in zip(b["size"], cells))
+        elif b["spacing"] is not None:
+            spacing = b["spacing"]
+        else:
+            ctx.fail_key(
+                path, "needs spacing (the body's cell size, local length) or size (its grid's extent)"
+            )
+        origin = b["origin"] or tuple(-0.5 * c * h for c, h in zip(cells, spacing))
+        zero_w = 0.0 if nd == 2 else (0.0, 0.0, 0.0)
+        rotation = b["rotation"] if b["rotation"] is not None else zero_w
+        frame_np = (_rotation_np(rotation, nd), np.asarray(b["position"], np.float64), b["scale"])
+        lo, hi = _world_box(cells, spacing, origin, frame_np)
+        if np.any(hi <= dom_lo) or np.any(lo >= dom_hi):
+            ctx.fail(
+                f"{path}.position",
+                list(b["position"]),
+                f"the body's grid (world box {_fmt(lo.round(6).tolist())} to {_fmt(hi.round(6).tolist())}) "
+                f"misses the fluid domain ({_fmt(dom_lo.tolist())} to {_fmt(dom_hi.tolist())})",
+            )
+        body_grid = Grid(cells, spacing, origin)
+        points = _cell_points(cells, spacing, origin)
+        node = b["shape"]
+        phi = _shape_phi(node, points, body_grid, [], dtype, ctx)
+        if not np.all(np.isfinite(phi)):
+            ctx.fail_key(f"{path}.shape", "gives NaN or infinite distances")
+        if not np.any(phi < 0):
+            ctx.fail_key(
+                f"{path}.shape",
+                f"covers no cell of the body's grid (local box {_fmt(list(origin))} to "
+                f"{_fmt([o + c * h for o, c, h in zip(origin, cells, spacing)])}); move it or enlarge the grid",
+            )
+        if node.needs_reinit():
+            phi = np.asarray(
+                _reinitialise(
+                    jnp.asarray(phi, dtype),
+                    jnp.asarray(spacing, dtype),
+                    iterations=_reinit_iterations(cells),
+                    scheme=settings.scheme,
+                ),
+                np.float64,
+            )
+        rho = _body_density(b["density"], body_grid, f"{path}.density", ctx)
+        frame = Frame.make(nd, b["position"], rotation, b["scale"], dtype=dtype)
+        w = b["angular_velocity"]
+        stack, slot = solid.add_body(
+            stack,
+            phi,
+            spacing,
+            origin=origin,
+            frame=frame,
+            density=rho,
+            velocity=b["velocity"],
+            angular_velocity=None if w is None else np.atleast_1d(np.asarray(w, np.float64)),
+        )
+        speed[slot] = b["speed"]
+        info.append(BodyInfo(names[i], slot, path, tuple(cells), b["speed"]))
+    return _BuiltBodies(settings, stack, speed, tuple(info))
+
+
+def check_fixed_dt(
+    source: str,
+    dt: float,
+    frame_dt: float,
+    config: Config,
+    state: State,
+    params: Params | None = None,
+    bodies: tuple[BodyInfo, ...] = (),
+) -> None:
     """Raise :class:`SceneError` (naming ``time.dt``) unless the fixed step ``dt`` (s) divides
     ``frame_dt`` (s) and meets ``dt * speed / min_spacing <= cfl`` for the speeds known in ``state``
-    and the scene (velocity, inflows, moving walls, obstacles)."""
-    from .simulate import speed_bound  # the outer loop owns the speed estimate
+    and the scene (velocity, inflows, moving walls, obstacles, bodies' rigid motion), and, given
+    ``params`` with moving body surfaces, the level-set bound ``dt * |speed| * sum(1 / h) /
+    solids.max_substeps <= solids.cfl`` of every body (``bodies`` names them)."""
+    from .simulate import levelset_rates, speed_bound  # the outer loop owns the speed estimates
 
     ctx = _Ctx(source)
 
@@ -884,13 +1576,38 @@ def check_fixed_dt(source: str, dt: float, frame_dt: float, config: Config, stat
             f"CFL number dt * {speed:g} (max speed) / {h:g} (min spacing) = {c:.3g} "
             f"exceeds time.cfl = {config.cfl:g}",
         )
+    settings = config.bodies
+    if params is None or settings is None or not settings.move_surfaces:
+        return
+    rates = levelset_rates(config, params, state)
+    for b in bodies or [BodyInfo(f"slot {i}", i, f"slot {i}", (), 0.0) for i in range(len(rates))]:
+        c = dt * rates[b.slot] / settings.max_substeps
+        if c > settings.cfl:
+            ctx.fail(
+                "time.dt",
+                dt,
+                f"body {b.name!r} ({b.path}.speed = {float(params.body_speed[b.slot]):g}) needs level-set CFL "
+                f"number dt * |speed| * sum(1/h) / solids.max_substeps = {c:.3g}, over solids.cfl = "
+                f"{settings.cfl:g}; lower time.dt or the speed, or raise solids.max_substeps",
+            )
 
 
-def _fingerprint(raw: dict) -> str:
-    """Hash of what a checkpoint depends on: everything but the run length, outputs and name."""
+def _fingerprint(raw: dict, files=()) -> str:
+    """Hash of what a checkpoint depends on: everything but the run length, outputs and name, and
+    the contents of the files the scene reads (meshes, densities)."""
     keep = {k: v for k, v in raw.items() if k not in ("output", "scene")}
     if isinstance(keep.get("time"), dict):
         free = ("frames", "max_cfl", "max_substeps")
         keep["time"] = {k: v for k, v in keep["time"].items() if k not in free}
+    if isinstance(keep.get("solids"), dict):  # output settings
+        keep["solids"] = {
+            k: v for k, v in keep["solids"].items() if k not in ("mesh_format", "mass_properties")
+        }
+    if files:
+        contents = []
+        for path in sorted(set(files)):
+            with open(path, "rb") as f:
+                contents.append(hashlib.sha256(f.read()).hexdigest())
+        keep["__files__"] = contents
     text = json.dumps(keep, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

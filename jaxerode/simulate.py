@@ -21,7 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import bodies as solid
 from . import world
+from .frame import Frame
+from .grid import Grid
 from .scene import Scene, SceneError, check_fixed_dt
 
 CHECKPOINT = "checkpoint.npz"
@@ -32,7 +35,7 @@ class SimulationError(RuntimeError):
     """A run that went unstable: a NaN or infinity in a field, or a CFL number past the limit.
 
     Attributes:
-        field: the field that failed (``velocity``, ``pressure`` or a scalar name).
+        field: the field that failed (``velocity``, ``pressure``, a scalar name or ``bodies``).
         step: the step at which it failed (counting from 0, like ``State.step`` before the step).
     """
 
@@ -53,10 +56,18 @@ def _extent(ob) -> float:
     return math.hypot(*ob.size)
 
 
+def _body_extents(b) -> np.ndarray:
+    """Per slot of a host Bodies: the farthest world distance of its grid's box from its frame origin."""
+    ext = np.asarray(b.shape, np.float64) * np.asarray(b.spacing, np.float64)  # (capacity, d)
+    lo = np.asarray(b.origin, np.float64)
+    far = np.maximum(np.abs(lo), np.abs(lo + ext))  # per axis, the farther face
+    return np.sqrt(np.sum(far * far, axis=1)) * np.asarray(b.frame.scale, np.float64)
+
+
 def speed_bound(config: world.Config, state: world.State | None = None) -> float:
     """The fastest speed in the scene (length/s): the inflow speeds, the moving walls, the
-    obstacles' rigid motion (``|v| + |omega| * (extent + dx)``, the faces near the surface that
-    take the solid's velocity) and, given a state, its largest velocity component."""
+    obstacles' and bodies' rigid motion (``|v| + |omega| * (extent + dx)``, the faces near the
+    surface that take the solid's velocity) and, given a state, its largest velocity component."""
     s = 0.0
     for pair in config.boundaries:
         for side in pair:
@@ -69,31 +80,77 @@ def speed_bound(config: world.Config, state: world.State | None = None) -> float
         w = ob.angular_velocity
         w = abs(w) if isinstance(w, float) else math.hypot(*w)
         s = max(s, math.hypot(*ob.velocity) + w * (_extent(ob) + h))
+    if state is not None and state.bodies is not None:
+        b = jax.device_get(state.bodies)
+        v = np.linalg.norm(np.asarray(b.velocity, np.float64), axis=1)
+        w = np.linalg.norm(np.asarray(b.angular_velocity, np.float64), axis=1)
+        rigid = np.where(np.asarray(b.active), v + w * (_body_extents(b) + h), 0.0)
+        s = max(s, float(rigid.max(initial=0.0)))
     if state is not None:
         s = max(s, float(world.max_speed(state.u)))
     return s
 
 
+def levelset_rates(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
+    """Per body slot, ``|speed| / scale * sum_a 1 / h_a`` (1/time): a fluid step ``dt`` moves the
+    body's surface with level-set CFL number ``dt * rate / substeps`` (equation 2 with TVD-RK3
+    substeps, see :func:`jaxerode.bodies.advance_surfaces`). Zeros when the surfaces do not move."""
+    settings = config.bodies
+    if settings is None or state.bodies is None:
+        return np.zeros(0)
+    b = jax.device_get(state.bodies)
+    if not settings.move_surfaces:
+        return np.zeros(b.capacity)
+    speed = np.abs(np.asarray(params.body_speed, np.float64))
+    rate = (
+        speed
+        / np.asarray(b.frame.scale, np.float64)
+        * np.sum(1.0 / np.asarray(b.spacing, np.float64), axis=1)
+    )
+    return np.where(np.asarray(b.active), rate, 0.0)
+
+
 def substeps(scene: Scene, speed: float) -> int:
-    """Steps for one frame so that ``dt * speed / min_dx <= cfl`` (``frame_dt / dt`` for a fixed dt)."""
+    """Steps for one frame so that ``dt * speed / min_dx <= cfl`` and every moving body surface
+    stays within its level-set bound ``dt * rate / solids.max_substeps <= solids.cfl`` (see
+    :func:`levelset_rates`); ``frame_dt / dt`` for a fixed dt."""
     if scene.dt is not None:
         return round(scene.frame_dt / scene.dt)
+    n = _fluid_substeps(scene, speed)
+    settings = scene.config.bodies
+    if settings is not None and settings.move_surfaces:
+        rate = float(levelset_rates(scene.config, scene.params, scene.state).max(initial=0.0))
+        n = max(n, math.ceil(scene.frame_dt * rate / (settings.cfl * settings.max_substeps)))
+    return n
+
+
+def _fluid_substeps(scene: Scene, speed: float) -> int:
     h = scene.config.grid.min_spacing
     return max(1, math.ceil(scene.frame_dt * speed / (scene.cfl * h)))
 
 
+# Level-set CFL numbers up to this factor over solids.cfl are round-off (float32 on the device).
+_LEVELSET_SLACK = 1.0 + 1e-4
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def _advance(state, params, n, limit, config):
-    """``n`` (traced) steps; also returns the largest step CFL number and the first step above ``limit``."""
+    """``n`` (traced) steps; also returns the largest step CFL number, the first step above
+    ``limit``, and the same two for the bodies' level-set CFL number against ``solids.cfl``."""
+    ls_limit = config.bodies.cfl * _LEVELSET_SLACK if config.bodies is not None else 0.0
 
     def body(_, carry):
-        s, peak, first = carry
+        s, peak, first, lpeak, lfirst = carry
         s = world.step(s, params, config)
         first = jnp.where((first < 0) & (s.cfl > limit), s.step - 1, first)
-        return s, jnp.maximum(peak, s.cfl), first
+        if s.levelset_cfl is not None:
+            lc = s.levelset_cfl
+            lfirst = jnp.where((lfirst < 0) & (lc > ls_limit), s.step - 1, lfirst)
+            lpeak = jnp.maximum(lpeak, lc)
+        return s, jnp.maximum(peak, s.cfl), first, lpeak, lfirst
 
-    init = (state, jnp.zeros((), state.cfl.dtype), jnp.asarray(-1, jnp.int32))
-    return jax.lax.fori_loop(0, n, body, init)
+    zero, none = jnp.zeros((), state.cfl.dtype), jnp.asarray(-1, jnp.int32)
+    return jax.lax.fori_loop(0, n, body, (state, zero, none, zero, none))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -203,7 +260,124 @@ def frame_arrays(host: world.State, scene: Scene, frame: int) -> dict[str, np.nd
             out[f"u_{'xyz'[a]}"] = uc
         for a, ua in enumerate(host.u):
             out[f"face_{'xyz'[a]}"] = np.asarray(ua)
+    if "bodies" in fields and host.bodies is not None:
+        b = host.bodies
+        for info in scene.bodies:
+            i, pre = info.slot, f"bodies/{info.name}/"
+            out[pre + "phi"] = np.asarray(b.phi[i])
+            out[pre + "density"] = np.asarray(b.density[i])
+            out[pre + "spacing"] = np.asarray(b.spacing[i])
+            out[pre + "origin"] = np.asarray(b.origin[i])
+            out[pre + "rotation"] = np.asarray(b.frame.rotation[i])
+            out[pre + "translation"] = np.asarray(b.frame.translation[i])
+            out[pre + "scale"] = np.asarray(b.frame.scale[i])
+            out[pre + "velocity"] = np.asarray(b.velocity[i])
+            out[pre + "angular_velocity"] = np.asarray(b.angular_velocity[i])
+            out[pre + "active"] = np.asarray(b.active[i])
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Bodies: their grids, meshes, contours and mass properties on the host.
+
+
+def body_view(bodies: solid.Bodies, slot: int) -> tuple[np.ndarray, Grid, Frame]:
+    """One body of a (host) stack: its phi (local length, the stack's shape), its grid in local
+    coordinates and its frame (local -> world)."""
+    b = jax.device_get(bodies)
+    grid = Grid(
+        b.shape, tuple(np.asarray(b.spacing[slot], np.float64)), tuple(np.asarray(b.origin[slot], np.float64))
+    )
+    frame = jax.tree.map(lambda a: np.asarray(a[slot], np.float64), b.frame)
+    return np.asarray(b.phi[slot], np.float64), grid, frame
+
+
+def _domain_bounds(grid) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The world rectangle a preview shows: the domain's first two axes."""
+    lo = grid.origin[:2]
+    return (lo[0], lo[1]), (lo[0] + grid.size[0], lo[1] + grid.size[1])
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _solid_phi(t, bodies, config):
+    """Signed distance of every solid (obstacles and bodies) at the fluid's cell centres."""
+    return world.obstacle_fields(config, t, jnp.result_type(float), bodies)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _bodies_phi(bodies, config):
+    """Signed distance of the union of the bodies at the fluid's cell centres (world length)."""
+    return solid.union_distance(bodies, config.grid.cell_centres(jnp.result_type(float)))[0]
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _mass_properties(bodies, method):
+    return solid.mass_properties(bodies, method)
+
+
+def body_contours(host: world.State, scene: Scene) -> list[np.ndarray]:
+    """The bodies' outlines as world polylines, as the previews draw them: in 2D each body's zero
+    level on its own grid; in 3D the zero level of the union of the bodies on the fluid grid, seen
+    along z as the preview is (its minimum along z for ``projection = "max"``, else the middle slice)."""
+    from . import meshes  # scikit-image and trimesh: only for scenes with bodies
+
+    if host.bodies is None or not scene.bodies:
+        return []
+    active = np.asarray(host.bodies.active)
+    g = scene.config.grid
+    if g.ndim == 2:
+        curves = []
+        for info in scene.bodies:
+            if active[info.slot]:
+                phi, grid, frame = body_view(host.bodies, info.slot)
+                curves += meshes.contours(phi, grid, frame)
+        return curves
+    phi = np.asarray(_bodies_phi(host.bodies, config=scene.config), np.float64)
+    flat = -_flatten(-phi, scene)  # a silhouette is the minimum of phi where the preview takes a maximum
+    return meshes.contours(flat, Grid(g.shape[:2], g.spacing[:2], g.origin[:2]))
+
+
+def body_records(host: world.State, scene: Scene) -> dict:
+    """Per body: world volume (length^d), mass and centre of mass (world length), equations (3)-(5)."""
+    if host.bodies is None or not scene.bodies:
+        return {}
+    mp = jax.device_get(_mass_properties(host.bodies, method=scene.output.mass_properties))
+    return {
+        b.name: {
+            "volume": float(mp.volume[b.slot]),
+            "mass": float(mp.mass[b.slot]),
+            "centre": [float(c) for c in mp.centre[b.slot]],
+        }
+        for b in scene.bodies
+    }
+
+
+def write_body_outputs(host: world.State, scene: Scene, out_dir: str, frame: int) -> list[str]:
+    """The frame's body files: in 3D one mesh per active body (marching cubes in world coordinates)
+    ``meshes/<name>_<frame:04d>.<mesh_format>`` (none for a body with no surface left); in 2D one
+    SVG of every body's contours, ``contours/frame_<frame:04d>.svg``. Returns the paths written."""
+    from . import meshes
+
+    if host.bodies is None or not scene.bodies:
+        return []
+    g = scene.config.grid
+    written = []
+    if g.ndim == 2:
+        path = os.path.join(out_dir, "contours", f"frame_{frame:04d}.svg")
+        meshes.write_svg(body_contours(host, scene), path, _domain_bounds(g))
+        return [path]
+    active = np.asarray(host.bodies.active)
+    for info in scene.bodies:
+        if not active[info.slot]:
+            continue
+        phi, grid, fr = body_view(host.bodies, info.slot)
+        mesh = meshes.marching_cubes(phi, grid, fr)
+        if len(mesh.faces) == 0:
+            continue
+        path = os.path.join(out_dir, "meshes", f"{info.name}_{frame:04d}.{scene.output.mesh_format}")
+        meshes.export_mesh(mesh, path)
+        written.append(path)
+    return written
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,6 +415,8 @@ _COLORMAPS = {
     "coolwarm": ["3b4cc0", "7b9ff9", "c0d4f5", "dddddd", "f2cbb7", "ee8468", "b40426"],
 }
 _SOLID_GREY = np.array([128.0, 128.0, 128.0])
+# The bodies' outlines on the previews (a colour none of the colour maps produces).
+CONTOUR_COLOR = (0, 255, 255)
 
 
 def colormap(values: np.ndarray, name: str, low: float, high: float) -> np.ndarray:
@@ -279,8 +455,8 @@ def _flatten(f: np.ndarray, scene: Scene) -> np.ndarray:
 
 
 def preview_image(host: world.State, scene: Scene) -> np.ndarray:
-    """The preview of a frame: uint8 RGB, y up, obstacles blended in grey, ``preview_scale`` pixels
-    per cell."""
+    """The preview of a frame: uint8 RGB, y up, obstacles and bodies blended in grey, the bodies'
+    outlines (:func:`body_contours`) drawn in ``CONTOUR_COLOR``, ``preview_scale`` pixels per cell."""
     out, g = scene.output, scene.config.grid
     if out.preview is None:
         raise ValueError('preview_image: the scene\'s output.preview is "none"')
@@ -295,15 +471,20 @@ def preview_image(host: world.State, scene: Scene) -> np.ndarray:
     if not high - low > 1e-12 * max(1.0, abs(high)):
         high = low + 1.0  # a uniform field: any range draws it
     rgb = colormap(f, out.colormap, low, high).astype(float)
-    if scene.config.obstacles:
-        phi, _ = world.obstacle_fields(scene.config, float(host.t), jnp.result_type(float))
+    if scene.config.obstacles or host.bodies is not None:
+        phi = _solid_phi(jnp.asarray(host.t), host.bodies, config=scene.config)
         # Coverage ramps over one cell across the surface, like the solver's fluid fractions.
         cover = _flatten(np.clip(0.5 - np.asarray(phi) / g.min_spacing, 0.0, 1.0), scene)
         rgb = (1 - cover[..., None]) * rgb + cover[..., None] * _SOLID_GREY
     img = np.transpose(rgb, (1, 0, 2))[::-1]  # [x, y] -> rows of y, top row highest
     k = out.preview_scale
-    img = np.repeat(np.repeat(img, k, axis=0), k, axis=1)
-    return img.round().astype(np.uint8)
+    img = np.repeat(np.repeat(img, k, axis=0), k, axis=1).round().astype(np.uint8)
+    curves = body_contours(host, scene)
+    if curves:
+        from .meshes import draw_contours
+
+        img = draw_contours(img, curves, _domain_bounds(g), CONTOUR_COLOR)
+    return img
 
 
 def _save_png(path: str, img: np.ndarray) -> None:
@@ -350,8 +531,11 @@ class _Progress:
 # The loop.
 
 
-def _record(host: world.State, scene: Scene, frame: int, n: int, dt: float, peak: float) -> dict:
+def _record(host: world.State, scene: Scene, frame: int, n: int, dt: float, peak: float, ls_peak=0.0) -> dict:
     vol = scene.config.grid.cell_volume
+    extra = {}
+    if scene.bodies:
+        extra = {"levelset_cfl": float(ls_peak), "bodies": body_records(host, scene)}
     return {
         "frame": frame,
         "t": float(host.t),
@@ -366,6 +550,7 @@ def _record(host: world.State, scene: Scene, frame: int, n: int, dt: float, peak
             name: float(np.sum(host.scalars[name], dtype=np.float64) * vol)
             for name in scene.config.scalar_names
         },
+        **extra,
     }
 
 
@@ -390,6 +575,34 @@ def _nan_error(host: world.State, scene: Scene, frame: int, t0: float, step0: in
     )
 
 
+def _levelset_error(scene: Scene, frame: int, step: int, peak, dt, needed=None) -> SimulationError:
+    """The SimulationError for a body surface past its level-set CFL bound (``peak`` at ``dt``), or
+    one whose bound needs ``needed`` steps per frame, more than ``time.max_substeps``."""
+    settings = scene.config.bodies
+    rates = levelset_rates(scene.config, scene.params, scene.state)
+    slot = int(np.argmax(rates))
+    info = next((b for b in scene.bodies if b.slot == slot), None)
+    name, path = (info.name, info.path) if info is not None else (f"slot {slot}", f"slot {slot}")
+    speed = float(np.asarray(scene.params.body_speed)[slot])
+    if needed is not None:
+        return SimulationError(
+            f"body {name!r} moves its surface too fast at step {step} (frame {frame}): {path}.speed = "
+            f"{speed:g} needs {needed} steps per frame to keep its level-set CFL number within "
+            f"solids.cfl = {settings.cfl:g} with solids.max_substeps = {settings.max_substeps}, over "
+            f"time.max_substeps = {scene.max_substeps}; lower the speed, or raise solids.max_substeps",
+            "bodies",
+            step,
+        )
+    return SimulationError(
+        f"body {name!r} is moving its surface too fast at step {step} (frame {frame}): level-set CFL "
+        f"number {peak:.3g} is over solids.cfl = {settings.cfl:g} with solids.max_substeps = "
+        f"{settings.max_substeps} ({path}.speed = {speed:g} at dt = {dt:.4g}); lower the speed or "
+        "time.dt, or raise solids.max_substeps",
+        "bodies",
+        step,
+    )
+
+
 def run(
     scene: Scene,
     out_dir: str | os.PathLike,
@@ -411,7 +624,8 @@ def run(
 
     Raises:
         SimulationError: a field went NaN or infinite, or the CFL number passed ``time.max_cfl``,
-            or a frame needed more than ``time.max_substeps`` steps.
+            or a frame needed more than ``time.max_substeps`` steps, or a body's level-set CFL
+            number passed ``solids.cfl``.
         SceneError: ``resume`` found a checkpoint of a different scene.
     """
     wall0 = time.perf_counter()
@@ -424,10 +638,12 @@ def run(
     ckpt = os.path.join(out_dir, CHECKPOINT)
     resuming = resume and os.path.exists(ckpt)
     if scene.dt is not None and not resuming:  # parse_scene checked it, but a Scene may be assembled by hand
-        check_fixed_dt(scene.source, scene.dt, scene.frame_dt, config, scene.state)
+        check_fixed_dt(scene.source, scene.dt, scene.frame_dt, config, scene.state, params, scene.bodies)
     os.makedirs(frame_dir, exist_ok=True)
     if scene.output.preview is not None:
         os.makedirs(preview_dir, exist_ok=True)
+    if scene.bodies:
+        os.makedirs(os.path.join(out_dir, "contours" if config.grid.ndim == 2 else "meshes"), exist_ok=True)
     dtype = scene.state.pressure.dtype
 
     def write_frame(host, k):
@@ -435,6 +651,7 @@ def run(
         _save_npz(os.path.join(frame_dir, stem + ".npz"), frame_arrays(host, scene, k), compress=True)
         if scene.output.preview is not None:
             _save_png(os.path.join(preview_dir, stem + ".png"), preview_image(host, scene))
+        write_body_outputs(host, scene, out_dir, k)
 
     def meta(done, records):
         return {"frame": done, "fingerprint": scene.fingerprint, "scene": scene.name, "records": records}
@@ -472,6 +689,11 @@ def run(
         "dt": scene.dt,
         "resumed_from": resumed_from,
     }
+    if scene.bodies:
+        summary["bodies"] = [
+            {"name": b.name, "slot": b.slot, "cells": list(b.cells), "speed": b.speed} for b in scene.bodies
+        ]
+        summary["mass_properties"] = scene.output.mass_properties
     limit = jnp.asarray(scene.max_cfl, dtype)
     bar = _Progress(total, progress)
     steps_run, step_time, compile_time = 0, 0.0, 0.0
@@ -509,6 +731,12 @@ def run(
                     f"field 'velocity' is NaN or infinite at step {step} (frame {k})", "velocity", step
                 )
             n = substeps(scene, speed)
+            if (
+                n > scene.max_substeps
+                and scene.dt is None
+                and _fluid_substeps(scene, speed) <= scene.max_substeps
+            ):
+                raise _levelset_error(scene, k, int(state.step), None, None, n)
             if n > scene.max_substeps:
                 raise SimulationError(
                     f"field 'velocity' is blowing up at step {int(state.step)} (frame {k}): max speed "
@@ -524,7 +752,9 @@ def run(
                 lambda s: (s.dt, s.t), state, (jnp.asarray(dt, dtype), jnp.asarray(t0_frame, dtype))
             )
             s0 = time.perf_counter()
-            new, peak, first = _advance(state, params, jnp.asarray(n, jnp.int32), limit, config=config)
+            new, peak, first, ls_peak, ls_first = _advance(
+                state, params, jnp.asarray(n, jnp.int32), limit, config=config
+            )
             host = jax.device_get(new)
             step_time += time.perf_counter() - s0
             steps_run += n
@@ -538,8 +768,10 @@ def run(
                     "velocity",
                     int(first),
                 )
+            if int(ls_first) >= 0:
+                raise _levelset_error(scene, k, int(ls_first), float(ls_peak), dt)
             state = new
-            records.append(_record(host, scene, k, n, dt, float(peak)))
+            records.append(_record(host, scene, k, n, dt, float(peak), float(ls_peak)))
             if k % scene.output.every == 0 or k == total:
                 write_frame(host, k)
             save_checkpoint(ckpt, host, meta(k, records))

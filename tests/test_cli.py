@@ -342,3 +342,78 @@ def test_preview_is_y_up_with_the_chosen_range(tiny):
     assert img.shape == (64, 64, 3)
     # inferno: bright at the top (high y), dark at the bottom.
     assert img[0, 0].sum() > 500 and img[-1, 0].sum() < 100
+
+
+BODY_SCENE = """
+[scene]
+name = "dissolving"
+
+[grid]
+shape = [16, 16]
+size = [1.0, 1.0]
+
+[time]
+frames = 3
+frame_dt = 0.05
+
+[buoyancy]
+temperature_field = "temperature"
+beta = 2.0
+
+[[fields]]
+name = "temperature"
+
+[[fields.sources]]
+shape = "sphere"
+centre = [0.5, 0.2]
+radius = 0.12
+rate = 5.0
+
+[solids]
+reinit_every = 2
+
+[[bodies]]
+name = "lump"
+cells = [16, 16]
+spacing = 0.025
+position = [0.5, 0.6]
+speed = -0.2
+density = { expression = "1000 + 2000 * (y + 0.2)" }
+shape = { type = "difference", shapes = [
+    { type = "box", half_size = [0.12, 0.1] },
+    { type = "sphere", centre = [0.12, 0.1], radius = 0.08 },
+] }
+
+[output]
+preview = "temperature"
+preview_scale = 8
+"""
+
+
+def test_a_scene_with_bodies_through_the_cli(tmp_path, capsys):
+    path = tmp_path / "dissolving.toml"
+    path.write_text(BODY_SCENE)
+    assert cli.main(["check", str(path)]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("dissolving: 2D 16x16 cells") and "0 obstacles, 1 body (lump)" in line
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--out", str(out), "--frames", "1", "--quiet"]) == 0
+    assert sorted(os.listdir(out / "contours")) == ["frame_0000.svg", "frame_0001.svg"]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["per_frame"][1]["bodies"]["lump"]) == {"volume", "mass", "centre"}
+    assert cli.main(["run", str(path), "--out", str(out), "--frames", "2", "--resume", "--quiet"]) == 0
+    assert json.loads((out / "summary.json").read_text())["resumed_from"] == 1
+    # a bad body: one line, exit 2
+    path.write_text(BODY_SCENE.replace("cells = [16, 16]", "cells = [16, 2]"))
+    assert cli.main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"jaxerode: error: {path}: bodies[0].cells[1] = 2: must be >= 4\n"
+
+
+def test_the_body_scenes_are_built_in(capsys):
+    assert cli.main(["scenes"]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+    assert "dissolve" in lines and "rock3d" in lines and "OBJ mesh per frame" in lines["rock3d"]
+    assert cli.main(["check", "rock3d"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("rock3d: 3D 32x32x32 cells") and "1 body (rock)" in out
