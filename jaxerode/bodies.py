@@ -315,15 +315,22 @@ def heaviside(phi, width):
     return 0.5 * (1.0 - x - jnp.sin(math.pi * x) / math.pi)
 
 
+def inside_fraction(phi, spacing, width: float = 1.0):
+    """Smoothed fraction of each cell inside the solid: the Richardson combination
+    ``(4 H_w - H_2w) / 3`` of sine-smoothed Heavisides of half-widths ``w`` and ``2 w``, with ``w``
+    ``width`` cells; the weight of ``method="smooth"`` mass properties and of mass exchange."""
+    # Each smoothed Heaviside alone is biased by the surface's curvature, relative error about
+    # (w / R)^2; the combination cancels that term, leaving a fourth-order remainder.
+    w = width * jnp.min(spacing)
+    return (4.0 * heaviside(phi, w) - heaviside(phi, 2.0 * w)) / 3.0
+
+
 def _properties_one(phi, density, spacing, origin, frame, method, width):
     d = phi.ndim
     if method == "count":
         inside = (phi < 0).astype(phi.dtype)
     elif method == "smooth":
-        # Richardson extrapolation of two widths: the smoothing's curvature bias (relative
-        # error ~ (width / radius)^2) cancels, leaving a fourth-order remainder.
-        w = width * jnp.min(spacing)
-        inside = (4.0 * heaviside(phi, w) - heaviside(phi, 2.0 * w)) / 3.0
+        inside = inside_fraction(phi, spacing, width)
     else:
         raise ValueError(f"mass-properties method must be 'count' or 'smooth', got {method!r}")
     idx = jnp.stack(jnp.meshgrid(*[jnp.arange(n, dtype=phi.dtype) for n in phi.shape], indexing="ij"), -1)

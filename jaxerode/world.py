@@ -29,6 +29,7 @@ from .fluid.advect import SCHEMES, advect_cells, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, project, subtract_gradient
 from .grid import Grid, cells_to_faces
 from .phenomena import erosion as erosion_law
+from .phenomena import sediment as sediment_law
 from .shapes import Obstacle
 
 
@@ -70,6 +71,7 @@ class Config:
         buoyancy_density, buoyancy_temperature: names of the fields that drive buoyancy, if any.
         bodies: settings of the solid bodies (their level sets live in ``State.bodies``), or None.
         erosion: erosion settings (paper 5.1; needs bodies; constants in ``Params.erosion``), or None.
+        sediment: sedimentation settings (paper 5.2; constants in ``Params.sediment``), or None.
     """
 
     grid: Grid
@@ -89,6 +91,7 @@ class Config:
     buoyancy_temperature: str | None = None
     bodies: solid.BodySettings | None = None
     erosion: erosion_law.ErosionConfig | None = None
+    sediment: sediment_law.SedimentConfig | None = None
 
     def __post_init__(self):
         g = self.grid
@@ -118,6 +121,16 @@ class Config:
         for i, ob in enumerate(self.obstacles):
             if ob.ndim != g.ndim:
                 raise ValueError(f"Config.obstacles[{i}] is {ob.ndim}D but the grid is {g.ndim}D")
+        sed = self.sediment
+        if sed is not None:
+            if sed.field not in names:
+                raise ValueError(f"Config.sediment.field names {sed.field!r}, but the fields are {names}")
+            cap = 0 if self.bodies is None else self.bodies.capacity
+            for i in sed.ground:
+                if not 0 <= i < cap:
+                    raise ValueError(
+                        f"Config.sediment.ground holds body slot {i}, but there are {cap} slots (Config.bodies)"
+                    )
         if self.erosion is not None and self.bodies is None:
             raise ValueError("Config.erosion needs Config.bodies (erosion acts on the bodies' surfaces)")
         if self.bodies is not None and len(self.bodies.shape) != g.ndim:
@@ -132,7 +145,8 @@ class Config:
     @property
     def moves_surfaces(self) -> bool:
         """Whether the step moves the bodies' level sets (a normal speed or a phenomenon acts)."""
-        return self.bodies is not None and (self.bodies.move_surfaces or self.erosion is not None)
+        deposits = self.sediment is not None and bool(self.sediment.ground)
+        return self.bodies is not None and (self.bodies.move_surfaces or self.erosion is not None or deposits)
 
 
 class Params(eqx.Module):
@@ -150,6 +164,7 @@ class Params(eqx.Module):
         body_speed: ``(capacity,)`` normal speed of each body's surface (length/time; positive
             grows it, equation 2), applied when ``Config.bodies.move_surfaces``.
         erosion: the erosion constants per body (paper 5.1), when ``Config.erosion``.
+        sediment: the settling constants (paper 5.2), when ``Config.sediment``.
     """
 
     gravity: Float[Array, " d"]
@@ -162,6 +177,7 @@ class Params(eqx.Module):
     sources: dict[str, Float[Array, ...]]
     body_speed: Float[Array, " b"] | None = None
     erosion: erosion_law.ErosionParams | None = None
+    sediment: sediment_law.SedimentParams | None = None
 
 
 class State(eqx.Module):
@@ -226,7 +242,13 @@ def make_params(config: Config, **values) -> Params:
         density=1.0,
     )
     erosion = values.pop("erosion", None)
-    known = sorted(defaults) + ["body_speed", "erosion", "kappa", "sources"]
+    sediment = values.pop("sediment", None)
+    if config.sediment is not None:
+        if not isinstance(sediment, sediment_law.SedimentParams):
+            sediment = sediment_law.make_params(dtype=dtype, **(sediment or {}))
+    elif sediment is not None:
+        raise ValueError("make_params: sediment needs Config.sediment")
+    known = sorted(defaults) + ["body_speed", "erosion", "kappa", "sediment", "sources"]
     for k in values:
         if k not in defaults and k != "body_speed":
             raise ValueError(f"make_params: unknown parameter {k!r}; known: {known}")
@@ -249,7 +271,7 @@ def make_params(config: Config, **values) -> Params:
         defaults["body_speed"] = jnp.broadcast_to(defaults["body_speed"], (config.bodies.capacity,))
     if defaults["gravity"].shape != (g.ndim,):
         raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
-    return Params(kappa=kappa, sources=sources, erosion=erosion, **defaults)
+    return Params(kappa=kappa, sources=sources, erosion=erosion, sediment=sediment, **defaults)
 
 
 def make_state(
@@ -414,6 +436,13 @@ def step(state: State, params: Params, config: Config) -> State:
                 config.diffusion_rtol,
             )
 
+    # Settling of the suspended mass (10): a conservative flux through the open faces.
+    sed = config.sediment
+    if sed is not None:
+        scalars[sed.field] = sediment_law.settle(
+            scalars[sed.field], dt, params.gravity, g, bcs, fractions, params.sediment, sed.hindered
+        )
+
     # Surfaces of the bodies: equation (2) with the normal speeds, then reinitialisation.
     levelset_cfl = state.levelset_cfl
     settings = config.bodies
@@ -423,7 +452,17 @@ def step(state: State, params: Params, config: Config) -> State:
         if config.erosion is not None:
             # erosion (5.1): the flow at the end of the step shears each surface
             speed = speed + erosion_law.erosion_speed(bodies, u, g, bcs, params.erosion, config.erosion)
-        bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings)
+        velocity = None
+        if sed is not None and sed.ground:
+            # deposition (11): ground surfaces rise against gravity where sediment arrives
+            velocity = sediment_law.deposition_velocity(
+                bodies, scalars[sed.field], params.gravity, g, params.sediment, sed
+            )
+        before = bodies
+        bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings, velocity)
+        if sed is not None and sed.exchange:
+            # what the bodies lost goes into suspension, what they gained comes out of it
+            scalars[sed.field] = sediment_law.exchange_mass(before, bodies, scalars[sed.field], g, sed)
         if settings.reinit_every:
             bodies = jax.lax.cond(
                 (state.step + 1) % settings.reinit_every == 0,
