@@ -189,3 +189,14 @@ def test_channel_flow_poiseuille():
     p = np.asarray(state.pressure)
     dpdx = np.gradient(p.mean(axis=1), g.spacing[0])[nx // 4 : 3 * nx // 4]
     np.testing.assert_allclose(dpdx, -8 * nu * umax / H**2, rtol=0.03)
+
+
+def test_inflow_faces_stay_open_next_to_a_solid_elsewhere():
+    """Regression: the solid distance is padded with zero gradient at an inflow side, so the inflow
+    faces keep their full fluid fraction when an obstacle sits elsewhere in the channel."""
+    cfg = _case_config(**PROJECTION_CASES["channel_2d"])
+    g = cfg.grid
+    phi, _ = obstacle_fields(cfg, 0.0, jnp.float64)
+    fr = fluid_fractions(g, cfg.boundaries, phi, jnp.float64)
+    np.testing.assert_array_equal(np.asarray(fr[0][0]), 1.0)
+    np.testing.assert_array_equal(np.asarray(fr[0][-1]), 1.0)

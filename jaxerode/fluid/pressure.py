@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
-from ..boundary import Boundaries, boundary_face_mask, is_closed, pad_cells, pad_pressure
+from ..boundary import Boundaries, boundary_face_mask, closed_box, is_closed, pad_cells, pad_pressure
 from ..grid import Grid, cell_gradient, cells_to_faces, divergence
 from . import multigrid
 from .pcg import solve_spd
@@ -75,7 +75,9 @@ def fluid_fractions(grid: Grid, bcs: Boundaries, solid_phi: jnp.ndarray | None, 
     """
     if solid_phi is None:
         return tuple(jnp.ones(grid.face_shape(a), dtype) for a in range(grid.ndim))
-    phip = pad_cells(solid_phi, grid, bcs)
+    # The solid's distance continues past the domain's sides with zero gradient whatever the side
+    # is: an inflow's scalar values must not pin the distance there (that halved inflow faces).
+    phip = pad_cells(solid_phi, grid, closed_box(grid.ndim))
     out = []
     for a in range(grid.ndim):
         phi_f = cells_to_faces(phip, a, grid.periodic[a])
