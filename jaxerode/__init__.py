@@ -4,16 +4,24 @@ After Wojtan, Carlson, Mucha and Turk, "Animating Corrosion and Erosion" (2007);
 in docstrings refer to that paper.
 """
 
-from . import simulate
+from . import bodies, levelset, simulate
+from .bodies import Bodies, BodySettings, add_body, mass_properties
 from .boundary import Side, closed_box, periodic_box
+from .frame import Frame
 from .fluid.pressure import PressureConfig
 from .grid import Grid
+from .phenomena.erosion import ErosionConfig
+from .phenomena.sediment import SedimentConfig
 from .scene import Scene, SceneError, load_scene
 from .shapes import Obstacle
 from .world import Config, Params, ScalarField, State, make_params, make_state, make_step, rollout, step
 
 __all__ = [
+    "Bodies",
+    "BodySettings",
     "Config",
+    "ErosionConfig",
+    "Frame",
     "Grid",
     "Obstacle",
     "Params",
@@ -21,11 +29,16 @@ __all__ = [
     "ScalarField",
     "Scene",
     "SceneError",
+    "SedimentConfig",
     "Side",
     "State",
+    "add_body",
+    "bodies",
     "closed_box",
+    "levelset",
     "load_scene",
     "make_params",
+    "mass_properties",
     "make_state",
     "make_step",
     "periodic_box",

@@ -143,6 +143,13 @@ def _public_callables():
     import jaxerode.fluid.pcg
     import jaxerode.fluid.pressure
     import jaxerode.grid
+    import jaxerode.bodies
+    import jaxerode.density
+    import jaxerode.frame
+    import jaxerode.levelset
+    import jaxerode.meshes
+    import jaxerode.phenomena.erosion
+    import jaxerode.phenomena.sediment
     import jaxerode.shapes
     import jaxerode.world
 
@@ -157,6 +164,13 @@ def _public_callables():
         jaxerode.grid,
         jaxerode.shapes,
         jaxerode.world,
+        jaxerode.frame,
+        jaxerode.levelset,
+        jaxerode.bodies,
+        jaxerode.meshes,
+        jaxerode.density,
+        jaxerode.phenomena.erosion,
+        jaxerode.phenomena.sediment,
         je.scene,
         je.simulate,
     ]
