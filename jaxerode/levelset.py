@@ -70,32 +70,38 @@ def _minabs(a, b):
     return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
 
 
+HALO = {"weno5": 3, "eno2": 2}
+
+
+def _one_sided_padded(p, axis: int, h, scheme: str):
+    """``(D^-, D^+)`` along ``axis`` of an array padded by ``HALO[scheme]`` cells along that axis."""
+    n = p.shape[axis] - 2 * HALO[scheme]
+    d = jnp.diff(p, axis=axis) / h
+    if scheme == "weno5":
+        # cell i of the interior is p[i + 3]: D^-_i = d[i + 2], D^+_i = d[i + 3]
+        v = [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
+        minus = _weno5(v[0], v[1], v[2], v[3], v[4])
+        plus = _weno5(v[5], v[4], v[3], v[2], v[1])
+        return minus, plus
+    # eno2: D^-_i = d[i + 1], D^+_i = d[i + 2]; second differences at cell i are dd[i + 1]
+    dd = jnp.diff(d, axis=axis) / h
+    dm = jax.lax.slice_in_dim(d, 1, 1 + n, axis=axis)
+    dp = jax.lax.slice_in_dim(d, 2, 2 + n, axis=axis)
+    c_left = jax.lax.slice_in_dim(dd, 0, n, axis=axis)
+    c_mid = jax.lax.slice_in_dim(dd, 1, 1 + n, axis=axis)
+    c_right = jax.lax.slice_in_dim(dd, 2, 2 + n, axis=axis)
+    return dm + 0.5 * h * _minabs(c_left, c_mid), dp - 0.5 * h * _minabs(c_mid, c_right)
+
+
 def one_sided(phi, axis: int, h, scheme: str = "weno5"):
     """Backward and forward derivatives ``(D^- phi, D^+ phi)`` along ``axis`` (units phi/length).
 
     ``h`` is the spacing along ``axis`` (length). WENO5 is fifth order where ``phi`` is smooth;
-    ENO2 second order.
+    ENO2 second order. Beyond the grid the field is extrapolated linearly.
     """
-    n = phi.shape[axis]
-    if scheme == "weno5":
-        p = _pad_linear(phi, axis, 3)
-        d = jnp.diff(p, axis=axis) / h  # d[j] = (p[j+1] - p[j]) / h, n + 5 entries
-        v = [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
-        # cell i of phi is p[i + 3]: D^-_i = d[i + 2], D^+_i = d[i + 3]
-        minus = _weno5(v[0], v[1], v[2], v[3], v[4])
-        plus = _weno5(v[5], v[4], v[3], v[2], v[1])
-        return minus, plus
-    if scheme == "eno2":
-        p = _pad_linear(phi, axis, 2)
-        d = jnp.diff(p, axis=axis) / h  # n + 3 entries; D^-_i = d[i + 1], D^+_i = d[i + 2]
-        dd = jnp.diff(d, axis=axis) / h  # second differences at p[j + 1]: cell i is dd[i + 1]
-        dm = jax.lax.slice_in_dim(d, 1, 1 + n, axis=axis)
-        dp = jax.lax.slice_in_dim(d, 2, 2 + n, axis=axis)
-        c_left = jax.lax.slice_in_dim(dd, 0, n, axis=axis)
-        c_mid = jax.lax.slice_in_dim(dd, 1, 1 + n, axis=axis)
-        c_right = jax.lax.slice_in_dim(dd, 2, 2 + n, axis=axis)
-        return dm + 0.5 * h * _minabs(c_left, c_mid), dp - 0.5 * h * _minabs(c_mid, c_right)
-    raise ValueError(f"level-set scheme must be one of {SCHEMES}, got {scheme!r}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"level-set scheme must be one of {SCHEMES}, got {scheme!r}")
+    return _one_sided_padded(_pad_linear(phi, axis, HALO[scheme]), axis, h, scheme)
 
 
 def _safe_sqrt(x):
@@ -129,6 +135,10 @@ def motion_rate(phi, spacing, speed=None, velocity=None, scheme: str = "weno5"):
     """
     spacing = jnp.asarray(spacing, phi.dtype)
     derivs = [one_sided(phi, a, spacing[a], scheme) for a in range(phi.ndim)]
+    return _rate(derivs, phi, speed, velocity)
+
+
+def _rate(derivs, phi, speed, velocity):
     rate = jnp.zeros_like(phi)
     if speed is not None:
         speed = jnp.asarray(speed, phi.dtype)
