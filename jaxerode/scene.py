@@ -44,6 +44,8 @@ from .fluid.advect import SCHEMES
 from .fluid.pressure import PressureConfig
 from .frame import Frame, rotation_matrix
 from .grid import Grid
+from .phenomena import erosion as erosion_law
+from .phenomena import sediment as sediment_law
 from .shapes import SHAPES, Obstacle
 from .world import Config, Params, ScalarField, State, make_params, make_state
 
@@ -641,6 +643,114 @@ def _body_name(v, path, ctx):
     return v
 
 
+# Erosion (paper 5.1): [erosion] holds the settings, each eroding body an ``erosion`` table.
+
+EROSION = {
+    "shear": Key(string(erosion_law.SHEAR), "tangential"),
+    "distance": Key(POSITIVE, 1.0),
+    "band": Key(POSITIVE, 3.0),
+    "smooth": Key(NONNEGATIVE, 0.0),
+}
+TAU_C = {
+    "expression": Key(string()),
+    "file": Key(string()),
+    "image": Key(string()),
+    "axes": Key(vector(string(AXES), length=2)),
+    "low": Key(NONNEGATIVE),
+    "high": Key(NONNEGATIVE),
+}
+_TAU_C_IMAGE_ONLY = ("axes", "low", "high")
+# tau_c inside a protect region: far above any stress, finite so that float32 and gradients stay finite.
+PROTECTED_TAU_C = 1e30
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _tau_c(v, path, ctx):
+    """A critical shear stress: a number, or one of ``{expression = "..."}``, ``{file = "..."}``,
+    ``{image = "...", axes = [..], low = .., high = ..}``."""
+    if not isinstance(v, dict):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            ctx.fail(
+                path,
+                v,
+                "must be a number or a table { expression = '...' }, { file = '...' } or "
+                f"{{ image = '...', low = ..., high = ... }}, got {_typename(v)}",
+            )
+        return ("constant", NONNEGATIVE(v, path, ctx))
+    t = read_table(v, TAU_C, path, ctx)
+    given = [k for k in ("expression", "file", "image") if t[k] is not None]
+    if len(given) != 1:
+        what = "none" if not given else " and ".join(given)
+        ctx.fail(path, v, f"give exactly one of expression, file and image (got {what})")
+    kind = given[0]
+    if kind != "image":
+        for k in _TAU_C_IMAGE_ONLY:
+            if k in v:
+                ctx.fail(f"{path}.{k}", v[k], f"only applies to an image map ({path} = {{ image = ... }})")
+    if kind == "expression":
+        return ("expression", t["expression"])
+    name = t[kind]
+    where = f"{path}.{kind}"
+    ext = os.path.splitext(name)[1].lower()
+    if kind == "file":
+        if ext not in (".npy", ".npz"):
+            hint = f" (for a picture use {path} = {{ image = ... }})" if ext == ".png" else ""
+            ctx.fail(where, name, f"must be a .npy or .npz file, got extension {ext!r}{hint}")
+        return ("file", (name, _resolve_file(name, where, ctx)))
+    if ext != ".png":
+        ctx.fail(where, name, f"must be a PNG file (.png), got extension {ext!r}")
+    full = _resolve_file(name, where, ctx)
+    with open(full, "rb") as f:
+        if f.read(8) != _PNG_SIGNATURE:
+            ctx.fail(where, name, "is not a PNG file (its first bytes are not the PNG signature)")
+    axes = t["axes"] or (("x", "y") if ctx.ndim == 2 else ("x", "z"))
+    idx = tuple(AXES.index(a) for a in axes)
+    for i, a in enumerate(idx):
+        if a >= ctx.ndim:
+            ctx.fail(f"{path}.axes[{i}]", axes[i], f"is not an axis of the {ctx.ndim}D scene")
+    if idx[0] == idx[1]:
+        ctx.fail(f"{path}.axes", list(axes), "must name two different axes")
+    for k in ("low", "high"):
+        if t[k] is None:
+            ctx.fail_key(f"{path}.{k}", "missing (an image map needs low and high: tau_c at black and white)")
+    return ("image", (name, full, idx, t["low"], t["high"]))
+
+
+BODY_EROSION = {
+    "k": Key(NONNEGATIVE, _REQUIRED),
+    "K": Key(POSITIVE, 1.0),
+    "m": Key(POSITIVE, 0.5),
+    "a": Key(POSITIVE, 1.0),
+    "tau_c": Key(_tau_c, ("constant", 0.0)),
+    "protect": Key(lambda v, p, c: _shape_list(v, p, c), ()),
+}
+
+# Sedimentation (paper 5.2).
+
+SEDIMENT = {
+    "field": Key(string(), "sediment"),
+    "hindered": Key(string(sediment_law.HINDERED), "paper"),
+    "radius": Key(POSITIVE, 1e-4),
+    "particle_density": Key(POSITIVE, 2650.0),
+    "fluid_density": Key(POSITIVE, 1000.0),
+    "viscosity": Key(POSITIVE, 1e-3),
+    "c_max": Key(number(low=0.0, high=1.0, low_open=True), 0.7),
+    "n": Key(POSITIVE, 5.0),
+    "exchange": Key(boolean(), True),
+    "distance": Key(POSITIVE, 1.0),
+    "ground": Key(vector(string(), length=None), ()),
+}
+
+
+def optional_table(spec: dict[str, Key]) -> Parser:
+    """A table checked against ``spec``, or None when the section is absent."""
+
+    def parse(v, path, ctx):
+        return None if v is None else read_table(v, spec, path, ctx)
+
+    return parse
+
+
 BODY = {
     "name": Key(_body_name),
     "cells": Key(vector(integer(low=4)), _REQUIRED),
@@ -655,6 +765,8 @@ BODY = {
     "speed": Key(ANY_NUMBER, 0.0),
     "shape": Key(_shape, _REQUIRED),
     "density": Key(_density, ("constant", 1.0)),
+    "erosion": Key(optional_table(BODY_EROSION)),
+    "ground": Key(boolean(), False),
 }
 
 # The sections in the order they are read: the grid fixes the dimension every vector is checked
@@ -670,6 +782,8 @@ TOP = {
     "obstacles": Key(tables(OBSTACLE), []),
     "solids": Key(table(SOLIDS), {}),
     "bodies": Key(tables(BODY), []),
+    "erosion": Key(optional_table(EROSION)),
+    "sediment": Key(optional_table(SEDIMENT)),
     "output": Key(table(OUTPUT), {}),
 }
 
@@ -690,6 +804,10 @@ SECTIONS = {
     "bodies.shape": SHAPE,
     "bodies.density": DENSITY,
     "bodies.density.strata": STRATA,
+    "bodies.erosion": BODY_EROSION,
+    "bodies.erosion.tau_c": TAU_C,
+    "erosion": EROSION,
+    "sediment": SEDIMENT,
     "output": OUTPUT,
 }
 
@@ -783,6 +901,13 @@ class Scene:
         solids = f"{n_ob} obstacle{'s' if n_ob != 1 else ''}"
         if n_b:
             solids += f", {n_b} bod{'ies' if n_b != 1 else 'y'} ({', '.join(b.name for b in self.bodies)})"
+        eroding = [b.name for b in self.bodies if b.erodes]
+        if eroding:
+            solids += f", erosion ({', '.join(eroding)})"
+        sed = self.config.sediment
+        if sed is not None:
+            ground = [b.name for b in self.bodies if b.slot in sed.ground]
+            solids += f", sediment in {sed.field!r}" + (f" (ground: {', '.join(ground)})" if ground else "")
         return (
             f"{self.name}: {g.ndim}D {shape} cells (spacing {h}), fields: {fields}, "
             f"{solids}, {self.frames} frames x {self.frame_dt:g} s = "
@@ -895,6 +1020,8 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         scalars.append(ScalarField(f["name"], diffuse=diffuse, advect=f["advect"]))
     obstacles = tuple(_obstacle(ob, f"obstacles[{i}]", ctx) for i, ob in enumerate(top["obstacles"]))
     built = _build_bodies(top["solids"], top["bodies"], raw, grid, ctx)
+    erosion = _erosion(top["erosion"], built, raw, ctx)
+    sediment, sediment_params = _sediment(top["sediment"], built, ctx)
     output = _output(top["output"], grid, names, ctx, bodies=bool(built.info), solids=top["solids"])
 
     if time["max_cfl"] < time["cfl"]:
@@ -919,6 +1046,8 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
             buoyancy_density=buoy["density_field"],
             buoyancy_temperature=buoy["temperature_field"],
             bodies=built.settings,
+            erosion=erosion,
+            sediment=sediment,
         )
     except ValueError as e:  # the checks above should catch everything first; never show a traceback
         raise SceneError(f"{source}: {e}") from None
@@ -937,6 +1066,8 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         kappa={f["name"]: f["kappa"] for f in fields},
         sources={f["name"]: _sources(f, f"fields[{i}]", grid, ctx) for i, f in enumerate(fields)},
         **({} if built.speed is None else {"body_speed": built.speed}),
+        **({} if erosion is None else {"erosion": built.erosion}),
+        **({} if sediment is None else {"sediment": sediment_params}),
     )
     u0 = None
     if fluid["initial_velocity"] is not None:
@@ -1172,6 +1303,8 @@ class BodyInfo:
         path: its key path in the scene (``bodies[0]``), for messages.
         cells: its own grid's cells (the stack pads every body to the largest).
         speed: its normal speed (world length/time; negative shrinks it).
+        erodes: whether it has an ``erosion`` table (paper 5.1).
+        ground: whether it catches sediment (``ground = true``, paper 5.2).
     """
 
     name: str
@@ -1179,6 +1312,8 @@ class BodyInfo:
     path: str
     cells: tuple[int, ...]
     speed: float
+    erodes: bool = False
+    ground: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1187,6 +1322,7 @@ class _BuiltBodies:
     stack: solid.Bodies | None = None
     speed: np.ndarray | None = None
     info: tuple[BodyInfo, ...] = ()
+    erosion: dict | None = None  # make_params(erosion=...) arguments, when a body erodes
 
 
 def _rotation_np(rotation, ndim) -> np.ndarray:
@@ -1470,6 +1606,14 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
     dtype = jnp.result_type(float)
     stack = solid.empty(capacity, shape, dtype)
     speed = np.zeros(capacity)
+    # Erosion constants per slot; a body without an erosion table (and an empty slot) has k = 0.
+    erosion = {
+        "k": np.zeros(capacity),
+        "K": np.ones(capacity),
+        "m": np.full(capacity, 0.5),
+        "a": np.ones(capacity),
+        "tau_c": np.zeros((capacity,) + shape),
+    }
     info = []
     dom_lo = np.asarray(grid.origin)
     dom_hi = dom_lo + np.asarray(grid.size)
@@ -1536,8 +1680,200 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
             angular_velocity=None if w is None else np.atleast_1d(np.asarray(w, np.float64)),
         )
         speed[slot] = b["speed"]
-        info.append(BodyInfo(names[i], slot, path, tuple(cells), b["speed"]))
-    return _BuiltBodies(settings, stack, speed, tuple(info))
+        if b["erosion"] is not None:
+            law = b["erosion"]
+            for key in ("k", "K", "m", "a"):
+                erosion[key][slot] = law[key]
+            erosion["tau_c"][slot] = _tau_c_map(law, body_grid, shape, f"{path}.erosion", ctx)
+        info.append(
+            BodyInfo(names[i], slot, path, tuple(cells), b["speed"], b["erosion"] is not None, b["ground"])
+        )
+    eroding = any(b.erodes for b in info)
+    return _BuiltBodies(settings, stack, speed, tuple(info), erosion if eroding else None)
+
+
+def _pad_edge(values: np.ndarray, shape) -> np.ndarray:
+    """A body-cell array extended to the stack's shape past its upper ends (edge values repeated)."""
+    return np.pad(values, [(0, m - n) for n, m in zip(values.shape, shape)], mode="edge")
+
+
+def _read_tau_c_file(name, full, grid: Grid, where, ctx) -> np.ndarray:
+    """A tau_c map from a ``.npy`` file, or a ``.npz`` holding one array or one named ``tau_c``."""
+    try:
+        if full.lower().endswith(".npy"):
+            values = np.load(full, allow_pickle=False)
+        else:
+            with np.load(full, allow_pickle=False) as data:
+                keys = list(data.keys())
+                if "tau_c" in keys:
+                    values = data["tau_c"]
+                elif len(keys) == 1:
+                    values = data[keys[0]]
+                else:
+                    ctx.fail(where, name, f"holds arrays {keys}; name the map 'tau_c' or keep one array")
+    except SceneError:
+        raise
+    except Exception as e:  # noqa: BLE001 (numpy raises several types for a damaged file)
+        ctx.fail(where, name, f"cannot be read ({' '.join(str(e).split())})")
+    values = np.asarray(values)
+    if not np.issubdtype(values.dtype, np.number) or np.iscomplexobj(values):
+        ctx.fail(where, name, f"holds {values.dtype} values, expected real numbers")
+    if values.shape != tuple(grid.shape):
+        ctx.fail(
+            where,
+            name,
+            f"holds an array of shape {values.shape}, the body's cells are {tuple(grid.shape)}",
+        )
+    return values.astype(np.float64)
+
+
+def _read_png(name, full, where, ctx) -> np.ndarray:
+    """A grayscale PNG as values in [0, 1] (8- or 16-bit, or 1-bit), rows top to bottom."""
+    import skimage.io  # only for scenes with image maps
+
+    try:
+        img = np.asarray(skimage.io.imread(full))
+    except Exception as e:  # noqa: BLE001 (imageio raises several types for a bad file)
+        ctx.fail(where, name, f"cannot be read as a PNG ({' '.join(str(e).split())[:120]})")
+    if img.ndim == 3:
+        kind = {2: "grayscale with alpha", 3: "RGB", 4: "RGBA"}.get(img.shape[2], f"{img.shape[2]}-channel")
+        ctx.fail(
+            where,
+            name,
+            f"is a {kind} image ({img.shape[2]} channels); a tau_c map must be a grayscale PNG (one "
+            "channel; convert it, e.g. skimage.color.rgb2gray)",
+        )
+    if img.ndim != 2 or min(img.shape) < 1:
+        ctx.fail(where, name, f"holds an image of shape {img.shape}, expected rows x columns")
+    if img.dtype == bool:
+        return img.astype(np.float64)
+    if img.dtype == np.uint8 or img.dtype == np.uint16:
+        return img.astype(np.float64) / np.iinfo(img.dtype).max
+    ctx.fail(where, name, f"holds {img.dtype} pixels, expected an 8- or 16-bit grayscale PNG")
+
+
+def _image_map(spec, grid: Grid, where, ctx) -> np.ndarray:
+    """tau_c from a grayscale image laid over the body grid's box along two local axes: columns
+    (left to right) along the first axis, rows (bottom to top) along the second, ``low`` at black
+    and ``high`` at white, bilinear between pixel centres; constant along a third axis."""
+    from scipy import ndimage
+
+    name, full, (ax_u, ax_v), low, high = spec
+    gray = _read_png(name, full, where, ctx)
+    rows, cols = gray.shape
+    points = _cell_points(grid.shape, grid.spacing, grid.origin)
+    ext = np.asarray(grid.shape) * np.asarray(grid.spacing)
+    fu = (points[..., ax_u] - grid.origin[ax_u]) / ext[ax_u]  # 0 at the box's lower face, 1 at its upper
+    fv = (points[..., ax_v] - grid.origin[ax_v]) / ext[ax_v]
+    col = fu * cols - 0.5
+    row = (1.0 - fv) * rows - 0.5  # the top row is the largest coordinate, as in the previews
+    value = ndimage.map_coordinates(gray, [row.ravel(), col.ravel()], order=1, mode="nearest")
+    return low + (high - low) * value.reshape(grid.shape)
+
+
+def _tau_c_map(law, grid: Grid, shape, path, ctx) -> np.ndarray:
+    """The critical shear stress on the stack's grid (``shape``) for one body's ``erosion`` table:
+    its ``tau_c`` on the body's own cells (``grid``, local coordinates), extended past the upper
+    ends, and ``PROTECTED_TAU_C`` at the cells inside any ``protect`` shape."""
+    kind, value = law["tau_c"]
+    where = f"{path}.tau_c"
+    if kind == "constant":
+        tau = np.full(grid.shape, value)
+    elif kind == "file":
+        tau = _read_tau_c_file(*value, grid, f"{where}.file", ctx)
+        where = f"{where}.file"
+    elif kind == "image":
+        tau = _image_map(value, grid, f"{where}.image", ctx)
+    else:
+        where = f"{where}.expression"
+
+        def fn(x):
+            x = np.asarray(x, np.float64)
+            variables = {AXES[a]: x[..., a] for a in range(grid.ndim)}
+            return np.asarray(evaluate_expression(value, variables, where, ctx), np.float64)
+
+        with np.errstate(all="ignore"):
+            tau = np.asarray(density_fields.from_function(grid, fn), np.float64)
+    label = value[0] if kind in ("file", "image") else value
+    if not np.all(np.isfinite(tau)):
+        ctx.fail(where, label, f"gives {int(np.sum(~np.isfinite(tau)))} NaN or infinite critical stresses")
+    if np.any(tau < 0):
+        ctx.fail(where, label, f"gives negative critical stresses (down to {float(tau.min()):g})")
+    tau = _pad_edge(tau, shape)
+    if law["protect"]:
+        full = Grid(shape, grid.spacing, grid.origin)
+        points = _cell_points(shape, grid.spacing, grid.origin)
+        dtype = jnp.result_type(float)
+        for j, node in enumerate(law["protect"]):
+            inside = _shape_phi(node, points, full, [], dtype, ctx) < 0
+            if not np.any(inside):
+                ctx.fail_key(
+                    f"{path}.protect[{j}]",
+                    "covers no cell of the body's grid (its centre of every cell lies outside); move it "
+                    "or enlarge it",
+                )
+            tau = np.where(inside, PROTECTED_TAU_C, tau)
+    return tau
+
+
+def _erosion(t, built: _BuiltBodies, raw, ctx) -> erosion_law.ErosionConfig | None:
+    """``[erosion]`` and the bodies' ``erosion`` tables -> the ErosionConfig (None: nothing erodes)."""
+    if t is not None and not built.info:
+        ctx.fail("erosion", raw["erosion"], "there are no [[bodies]] to erode")
+    if built.erosion is None:
+        if t is not None:
+            ctx.fail(
+                "erosion",
+                raw["erosion"],
+                "no body erodes: give one an erosion table (bodies[i].erosion = { k = ... })",
+            )
+        return None
+    t = t or {k: key.default for k, key in EROSION.items()}
+    return erosion_law.ErosionConfig(
+        shear=t["shear"], distance=t["distance"], band=t["band"], smooth=t["smooth"]
+    )
+
+
+def _sediment(t, built: _BuiltBodies, ctx):
+    """``[sediment]`` and the bodies' ``ground`` flags -> (SedimentConfig, make_params arguments),
+    or (None, None) without a ``[sediment]`` section."""
+    if t is None:
+        for b in built.info:
+            if b.ground:
+                ctx.fail(
+                    f"{b.path}.ground", True, "needs a [sediment] section (the sediment that settles on it)"
+                )
+        return None, None
+    field = t["field"]
+    if field not in ctx.fields:
+        ctx.fail(
+            "sediment.field",
+            field,
+            f"names no field{_suggest(field, ctx.fields)}: the suspended sediment must be one of the "
+            f"[[fields]] (fields: {', '.join(ctx.fields) or 'none'})",
+        )
+    if not t["particle_density"] > t["fluid_density"]:
+        ctx.fail(
+            "sediment.particle_density",
+            t["particle_density"],
+            f"must be > sediment.fluid_density = {t['fluid_density']:g} (particles that settle)",
+        )
+    slots = [b.slot for b in built.info if b.ground]
+    names = [b.name for b in built.info]
+    for i, name in enumerate(t["ground"]):
+        if name not in names:
+            have = ", ".join(names) if names else "none: the scene has no [[bodies]]"
+            ctx.fail(f"sediment.ground[{i}]", name, f"no such body{_suggest(name, names)} (bodies: {have})")
+        slots.append(built.info[names.index(name)].slot)
+    config = sediment_law.SedimentConfig(
+        field=field,
+        hindered=t["hindered"],
+        ground=tuple(sorted(set(slots))),
+        exchange=t["exchange"],
+        distance=t["distance"],
+    )
+    params = {k: t[k] for k in ("radius", "particle_density", "fluid_density", "viscosity", "c_max", "n")}
+    return config, params
 
 
 def check_fixed_dt(
@@ -1566,7 +1902,7 @@ def check_fixed_dt(
             f"must divide time.frame_dt = {frame_dt:g} a whole number of times "
             f"(frame_dt / dt = {frame_dt / dt:.6g})",
         )
-    speed = speed_bound(config, state)
+    speed = speed_bound(config, state, params)
     h = config.grid.min_spacing
     c = dt * speed / h
     if c > config.cfl:

@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import bodies as solid
-from . import world
+from . import levelset, world
 from .frame import Frame
 from .grid import Grid
+from .phenomena import erosion as erosion_law
+from .phenomena import sediment as sediment_law
 from .scene import Scene, SceneError, check_fixed_dt
 
 CHECKPOINT = "checkpoint.npz"
@@ -64,11 +66,24 @@ def _body_extents(b) -> np.ndarray:
     return np.sqrt(np.sum(far * far, axis=1)) * np.asarray(b.frame.scale, np.float64)
 
 
-def speed_bound(config: world.Config, state: world.State | None = None) -> float:
+def settling_bound(config: world.Config, params: world.Params | None) -> float:
+    """The Stokes settling speed of the suspended sediment (length/s; equation 10 at c = 0, the
+    fastest, since hindering only slows it), or 0 without ``Config.sediment``."""
+    if config.sediment is None or params is None or params.sediment is None:
+        return 0.0
+    g = jnp.asarray(params.gravity)
+    return abs(float(sediment_law.settling_speed(jnp.zeros((), g.dtype), g, params.sediment, "paper")))
+
+
+def speed_bound(
+    config: world.Config, state: world.State | None = None, params: world.Params | None = None
+) -> float:
     """The fastest speed in the scene (length/s): the inflow speeds, the moving walls, the
     obstacles' and bodies' rigid motion (``|v| + |omega| * (extent + dx)``, the faces near the
-    surface that take the solid's velocity) and, given a state, its largest velocity component."""
-    s = 0.0
+    surface that take the solid's velocity), given a state its largest velocity component, and
+    given params the sediment's Stokes settling speed (its explicit flux is stable for
+    ``u_s dt / dx <= 1``, so it shares the fluid's CFL bound)."""
+    s = settling_bound(config, params)
     for pair in config.boundaries:
         for side in pair:
             if side.kind == "inflow":
@@ -91,16 +106,74 @@ def speed_bound(config: world.Config, state: world.State | None = None) -> float
     return s
 
 
-def levelset_rates(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
-    """Per body slot, ``|speed| / scale * sum_a 1 / h_a`` (1/time): a fluid step ``dt`` moves the
-    body's surface with level-set CFL number ``dt * rate / substeps`` (equation 2 with TVD-RK3
-    substeps, see :func:`jaxerode.bodies.advance_surfaces`). Zeros when the surfaces do not move."""
+def _phenomena(config: world.Config) -> bool:
+    """Whether a phenomenon (erosion, deposition) sets surface speeds from the flow."""
+    sed = config.sediment
+    return config.erosion is not None or (sed is not None and bool(sed.ground))
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _surface_motion(state, params, config):
+    """Per slot, the level-set rate ``max over cells of sum_a (|s| + |v_a|) / h_a`` (1/time, local
+    units) and the fastest surface speed ``max |s| + |v|`` (world length/time) of the normal speed
+    ``s`` (the body's own plus erosion's) and the deposition velocity ``v``, evaluated on ``state``
+    as the step evaluates them."""
+    bodies = state.bodies
+    d, dtype = config.grid.ndim, bodies.phi.dtype
+    pad = (1,) * d
+    speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + pad), bodies.phi.shape)
+    if config.erosion is not None:
+        speed = speed + erosion_law.erosion_speed(
+            bodies, state.u, config.grid, config.boundaries, params.erosion, config.erosion
+        )
+    live = bodies.active.reshape((-1,) + pad)
+    speed = jnp.where(live, speed, 0.0)
+    scale = bodies.frame.scale.reshape((-1,) + pad)
+    top = jnp.abs(speed)
+    sed = config.sediment
+    if sed is not None and sed.ground:
+        vel = sediment_law.deposition_velocity(
+            bodies, state.scalars[sed.field], params.gravity, config.grid, params.sediment, sed
+        )
+        vel = jnp.where(live[:, None], vel, 0.0)
+        top = top + jnp.sqrt(jnp.sum(vel * vel, axis=1))
+        rates = jax.vmap(lambda s, v, h: levelset.cfl_rate(h, s, v, dtype))(
+            speed / scale, vel / scale[:, None], bodies.spacing
+        )
+    else:
+        rates = jax.vmap(lambda s, h: levelset.cfl_rate(h, s, None, dtype))(speed / scale, bodies.spacing)
+    return rates, jnp.max(top.reshape(top.shape[0], -1), axis=1)
+
+
+def surface_speeds(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
+    """Per body slot, the fastest speed of its surface (world length/time) on ``state``: its
+    ``speed`` plus, with erosion or deposition, what the flow and the suspension give it now."""
     settings = config.bodies
     if settings is None or state.bodies is None:
         return np.zeros(0)
     b = jax.device_get(state.bodies)
-    if not settings.move_surfaces:
+    if not config.moves_surfaces:
         return np.zeros(b.capacity)
+    if _phenomena(config):
+        return np.asarray(_surface_motion(state, params, config=config)[1], np.float64)
+    return np.where(np.asarray(b.active), np.abs(np.asarray(params.body_speed, np.float64)), 0.0)
+
+
+def levelset_rates(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
+    """Per body slot, ``|speed| / scale * sum_a 1 / h_a`` (1/time): a fluid step ``dt`` moves the
+    body's surface with level-set CFL number ``dt * rate / substeps`` (equation 2 with TVD-RK3
+    substeps, see :func:`jaxerode.bodies.advance_surfaces`). With erosion or deposition the speed
+    is the one the flow and the suspension of ``state`` give (equations 8 and 11), cell by cell.
+    Zeros when the surfaces do not move."""
+    settings = config.bodies
+    if settings is None or state.bodies is None:
+        return np.zeros(0)
+    b = jax.device_get(state.bodies)
+    if not config.moves_surfaces:
+        return np.zeros(b.capacity)
+    if _phenomena(config):
+        rates = np.asarray(_surface_motion(state, params, config=config)[0], np.float64)
+        return np.where(np.asarray(b.active), rates, 0.0)
     speed = np.abs(np.asarray(params.body_speed, np.float64))
     rate = (
         speed
@@ -110,16 +183,18 @@ def levelset_rates(config: world.Config, params: world.Params, state: world.Stat
     return np.where(np.asarray(b.active), rate, 0.0)
 
 
-def substeps(scene: Scene, speed: float) -> int:
+def substeps(scene: Scene, speed: float, state: world.State | None = None) -> int:
     """Steps for one frame so that ``dt * speed / min_dx <= cfl`` and every moving body surface
     stays within its level-set bound ``dt * rate / solids.max_substeps <= solids.cfl`` (see
-    :func:`levelset_rates`); ``frame_dt / dt`` for a fixed dt."""
+    :func:`levelset_rates`, evaluated on ``state``, by default the scene's initial state);
+    ``frame_dt / dt`` for a fixed dt."""
     if scene.dt is not None:
         return round(scene.frame_dt / scene.dt)
     n = _fluid_substeps(scene, speed)
     settings = scene.config.bodies
-    if settings is not None and settings.move_surfaces:
-        rate = float(levelset_rates(scene.config, scene.params, scene.state).max(initial=0.0))
+    if settings is not None and scene.config.moves_surfaces:
+        state = scene.state if state is None else state
+        rate = float(levelset_rates(scene.config, scene.params, state).max(initial=0.0))
         n = max(n, math.ceil(scene.frame_dt * rate / (settings.cfl * settings.max_substeps)))
     return n
 
@@ -133,11 +208,16 @@ def _fluid_substeps(scene: Scene, speed: float) -> int:
 _LEVELSET_SLACK = 1.0 + 1e-4
 
 
+def _ls_limit(config: world.Config) -> float:
+    """The largest level-set CFL number a step may reach (``solids.cfl`` up to round-off)."""
+    return config.bodies.cfl * _LEVELSET_SLACK if config.bodies is not None else 0.0
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def _advance(state, params, n, limit, config):
     """``n`` (traced) steps; also returns the largest step CFL number, the first step above
     ``limit``, and the same two for the bodies' level-set CFL number against ``solids.cfl``."""
-    ls_limit = config.bodies.cfl * _LEVELSET_SLACK if config.bodies is not None else 0.0
+    ls_limit = _ls_limit(config)
 
     def body(_, carry):
         s, peak, first, lpeak, lfirst = carry
@@ -531,11 +611,62 @@ class _Progress:
 # The loop.
 
 
+def sediment_fluxes(host: world.State, scene: Scene) -> tuple[float, float]:
+    """The suspended sediment's mass flow (mass/s, mass/(length s) in 2D) through the domain's sides
+    at this instant: ``(into the domain through the inflows, out through the open sides)``.
+
+    An inflow carries its ``values`` entry for the field at the boundary faces' normal velocity; an
+    open side carries the next cell's concentration at the outward velocity (inflow through an open
+    side counts as negative outflow), plus the settling flux ``S u_s`` where gravity points out of it.
+    """
+    config = scene.config
+    sed, g = config.sediment, config.grid
+    S = np.asarray(host.scalars[sed.field], np.float64)
+    gravity = np.asarray(scene.params.gravity, np.float64)
+    gnorm = float(np.linalg.norm(gravity)) or 1.0
+    into = out = 0.0
+    for a in range(g.ndim):
+        if g.periodic[a]:
+            continue
+        area = math.prod(h for b, h in enumerate(g.spacing) if b != a)
+        u = np.asarray(host.u[a], np.float64)
+        for end, side in enumerate(config.boundaries[a]):
+            face = np.take(u, -1 if end else 0, axis=a)
+            inward = -face if end else face  # normal velocity into the domain
+            if side.kind == "inflow":
+                value = dict(side.values).get(sed.field, 0.0)
+                into += float(np.sum(value * inward)) * area
+            elif side.kind == "open":
+                cell = np.take(S, -1 if end else 0, axis=a)
+                out -= float(np.sum(cell * inward)) * area
+                down = gravity[a] / gnorm
+                if (down > 0) == bool(end) and down != 0:
+                    w = np.asarray(
+                        sediment_law.settling_speed(
+                            jnp.asarray(cell), jnp.asarray(gravity), scene.params.sediment, sed.hindered
+                        ),
+                        np.float64,
+                    )
+                    out += float(np.sum(cell * w)) * abs(down) * area
+    return into, out
+
+
 def _record(host: world.State, scene: Scene, frame: int, n: int, dt: float, peak: float, ls_peak=0.0) -> dict:
     vol = scene.config.grid.cell_volume
     extra = {}
     if scene.bodies:
         extra = {"levelset_cfl": float(ls_peak), "bodies": body_records(host, scene)}
+    sed = scene.config.sediment
+    if sed is not None:
+        into, out = sediment_fluxes(host, scene)
+        extra["sediment"] = {
+            "suspended_mass": float(np.sum(host.scalars[sed.field], dtype=np.float64) * vol),
+            "ground_mass": sum(
+                (extra["bodies"][b.name]["mass"] for b in scene.bodies if b.slot in sed.ground), 0.0
+            ),
+            "inflow_rate": into,
+            "outflow_rate": out,
+        }
     return {
         "frame": frame,
         "t": float(host.t),
@@ -575,28 +706,58 @@ def _nan_error(host: world.State, scene: Scene, frame: int, t0: float, step0: in
     )
 
 
-def _levelset_error(scene: Scene, frame: int, step: int, peak, dt, needed=None) -> SimulationError:
+def _motion_text(scene: Scene, info, slot: int, state: world.State) -> tuple[str, str]:
+    """What moves a body's surface, for messages: ``("bodies[0].speed = -3", "the speed")``, or with
+    erosion or deposition the fastest surface speed they give on ``state`` and the constant to lower."""
+    path = info.path if info is not None else f"slot {slot}"
+    speed = float(np.asarray(scene.params.body_speed)[slot])
+    erodes = info is not None and info.erodes
+    ground = info is not None and info.ground and _phenomena(scene.config)
+    if not (erodes or ground):
+        return f"{path}.speed = {speed:g}", "the speed"
+    causes = ([f"{path}.speed = {speed:g}"] if speed else []) + [f"{path}.erosion"] * erodes
+    causes += ["deposition on it (ground = true)"] * ground
+    top = float(surface_speeds(scene.config, scene.params, state)[slot])
+    lower = f"{path}.erosion.k" if erodes else "the sediment's settling speed (sediment.radius)"
+    return f"{' and '.join(causes)}: surface speed up to {top:.3g}", lower
+
+
+def _failing_step(state: world.State, params: world.Params, at: int, limit, config: world.Config):
+    """What step ``at`` (counting from ``state.step``) moved the surfaces with: the bodies at its
+    start and the flow and suspension at its end (erosion and deposition read those), recomputed
+    (``limit`` as the frame loop passes it, so nothing recompiles)."""
+    one = jnp.asarray(1, jnp.int32)
+    before = _advance(state, params, jnp.asarray(at - int(state.step), jnp.int32), limit, config=config)[0]
+    after = _advance(before, params, one, limit, config=config)[0]
+    return eqx.tree_at(lambda s: s.bodies, after, before.bodies)
+
+
+def _levelset_error(
+    scene: Scene, frame: int, step: int, peak, dt, needed=None, state: world.State | None = None
+) -> SimulationError:
     """The SimulationError for a body surface past its level-set CFL bound (``peak`` at ``dt``), or
-    one whose bound needs ``needed`` steps per frame, more than ``time.max_substeps``."""
+    one whose bound needs ``needed`` steps per frame, more than ``time.max_substeps``. ``state``
+    (default the initial one) is where the surface speeds are measured to find the body."""
     settings = scene.config.bodies
-    rates = levelset_rates(scene.config, scene.params, scene.state)
+    state = scene.state if state is None else state
+    rates = levelset_rates(scene.config, scene.params, state)
     slot = int(np.argmax(rates))
     info = next((b for b in scene.bodies if b.slot == slot), None)
-    name, path = (info.name, info.path) if info is not None else (f"slot {slot}", f"slot {slot}")
-    speed = float(np.asarray(scene.params.body_speed)[slot])
+    name = info.name if info is not None else f"slot {slot}"
+    what, lower = _motion_text(scene, info, slot, state)
     if needed is not None:
         return SimulationError(
-            f"body {name!r} moves its surface too fast at step {step} (frame {frame}): {path}.speed = "
-            f"{speed:g} needs {needed} steps per frame to keep its level-set CFL number within "
+            f"body {name!r} moves its surface too fast at step {step} (frame {frame}): {what} "
+            f"needs {needed} steps per frame to keep its level-set CFL number within "
             f"solids.cfl = {settings.cfl:g} with solids.max_substeps = {settings.max_substeps}, over "
-            f"time.max_substeps = {scene.max_substeps}; lower the speed, or raise solids.max_substeps",
+            f"time.max_substeps = {scene.max_substeps}; lower {lower}, or raise solids.max_substeps",
             "bodies",
             step,
         )
     return SimulationError(
         f"body {name!r} is moving its surface too fast at step {step} (frame {frame}): level-set CFL "
         f"number {peak:.3g} is over solids.cfl = {settings.cfl:g} with solids.max_substeps = "
-        f"{settings.max_substeps} ({path}.speed = {speed:g} at dt = {dt:.4g}); lower the speed or "
+        f"{settings.max_substeps} ({what} at dt = {dt:.4g}); lower {lower} or "
         "time.dt, or raise solids.max_substeps",
         "bodies",
         step,
@@ -724,19 +885,19 @@ def run(
         frame_wall = []
         for k in range(done + 1, total + 1):
             f0 = time.perf_counter()
-            speed = speed_bound(config, state)
+            speed = speed_bound(config, state, params)
             if not math.isfinite(speed):
                 step = int(state.step)
                 raise SimulationError(
                     f"field 'velocity' is NaN or infinite at step {step} (frame {k})", "velocity", step
                 )
-            n = substeps(scene, speed)
+            n = substeps(scene, speed, state)
             if (
                 n > scene.max_substeps
                 and scene.dt is None
                 and _fluid_substeps(scene, speed) <= scene.max_substeps
             ):
-                raise _levelset_error(scene, k, int(state.step), None, None, n)
+                raise _levelset_error(scene, k, int(state.step), None, None, n, state)
             if n > scene.max_substeps:
                 raise SimulationError(
                     f"field 'velocity' is blowing up at step {int(state.step)} (frame {k}): max speed "
@@ -768,8 +929,15 @@ def run(
                     "velocity",
                     int(first),
                 )
-            if int(ls_first) >= 0:
-                raise _levelset_error(scene, k, int(ls_first), float(ls_peak), dt)
+            # The level-set CFL number every substep reached (the step takes up to
+            # solids.max_substeps level-set substeps itself; past that bound the surface is wrong).
+            ls_bad = host.levelset_cfl is not None and float(host.levelset_cfl) > _ls_limit(config)
+            if int(ls_first) >= 0 or ls_bad:
+                at = int(ls_first) if int(ls_first) >= 0 else int(host.step) - 1
+                peak_ls = max(float(ls_peak), float(host.levelset_cfl))
+                raise _levelset_error(
+                    scene, k, at, peak_ls, dt, None, _failing_step(state, params, at, limit, config)
+                )
             state = new
             records.append(_record(host, scene, k, n, dt, float(peak), float(ls_peak)))
             if k % scene.output.every == 0 or k == total:
