@@ -35,7 +35,7 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
         theta: 1 for backward Euler, 1/2 for Crank-Nicolson.
         diag_bound: an upper bound of the diagonal of ``-lap`` (1/length^2), for Jacobi.
 
-    Returns ``(q_new, stats)``.
+    Returns ``(q_new, stats)`` (``num_steps``, and ``residual`` relative to the right-hand side).
     """
     zero = jnp.zeros_like(q)
     lap0 = lap(zero)
@@ -79,10 +79,12 @@ def diffuse_scalar(
 def diffuse_velocity(u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0, rtol=1e-6, max_steps=200):
     """Viscous step for each MAC component (``nu_dt`` is kinematic viscosity times dt, length^2).
 
+    Returns ``(u, stats)`` with the largest iteration count and residual of the components' solves.
+
     No-slip and moving walls come from the ghost layer; faces inside solids and the prescribed
     boundary faces are held at their values (the solid's velocity, the wall or inflow velocity).
     """
-    out, steps = [], 0
+    out, stats = [], []
     bound = sum(4.0 / h**2 for h in grid.spacing)
     for a, ua in enumerate(u):
 
@@ -90,7 +92,9 @@ def diffuse_velocity(u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0
             return laplacian(pad_face(v, a, grid, bcs), grid.spacing)
 
         free = boundary_face_mask(grid, bcs, a, ua.dtype) * (fractions[a] > 0).astype(ua.dtype)
-        new, stats = implicit_diffuse(ua, nu_dt, lap, free, theta, bound, rtol, max_steps)
+        new, st = implicit_diffuse(ua, nu_dt, lap, free, theta, bound, rtol, max_steps)
         out.append(new)
-        steps = steps + stats["num_steps"]
-    return tuple(out), steps
+        stats.append(st)
+    # the worst of the components' solves
+    worst = {k: jnp.max(jnp.stack([st[k] for st in stats])) for k in ("num_steps", "residual")}
+    return tuple(out), worst

@@ -28,6 +28,7 @@ from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, project, subtract_gradient
 from .grid import Grid, cells_to_faces
+from .phenomena import acid as acid_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .shapes import Obstacle
@@ -64,6 +65,8 @@ class Config:
         viscosity_theta, diffusion_theta: 1 = backward Euler, 0.5 = Crank-Nicolson.
         pressure: the pressure-solve settings.
         diffusion_rtol: relative residual of the implicit diffusion and viscosity solves.
+        diffusion_max_iterations: iteration cap of those solves (Jacobi-preconditioned CG); the
+            residual reached is in ``State.diffusion_residual``.
         cfl: the largest CFL number ``max|u| dt / dx`` that the outer loop may choose, in (0, 1].
         pressure_predictor: apply half of the last step's pressure gradient before advection
             (second order in time for the pressure splitting); off gives the classic first-order
@@ -72,6 +75,7 @@ class Config:
         bodies: settings of the solid bodies (their level sets live in ``State.bodies``), or None.
         erosion: erosion settings (paper 5.1; needs bodies; constants in ``Params.erosion``), or None.
         sediment: sedimentation settings (paper 5.2; constants in ``Params.sediment``), or None.
+        acid: strong-acid reaction settings (paper 5.3; needs bodies; constants in ``Params.acid``).
     """
 
     grid: Grid
@@ -85,6 +89,7 @@ class Config:
     diffusion_theta: float = 1.0
     pressure: PressureConfig = PressureConfig()
     diffusion_rtol: float = 1e-6
+    diffusion_max_iterations: int = 2000
     cfl: float = 0.9
     pressure_predictor: bool = True
     buoyancy_density: str | None = None
@@ -92,6 +97,7 @@ class Config:
     bodies: solid.BodySettings | None = None
     erosion: erosion_law.ErosionConfig | None = None
     sediment: sediment_law.SedimentConfig | None = None
+    acid: acid_law.AcidConfig | None = None
 
     def __post_init__(self):
         g = self.grid
@@ -131,6 +137,16 @@ class Config:
                     raise ValueError(
                         f"Config.sediment.ground holds body slot {i}, but there are {cap} slots (Config.bodies)"
                     )
+        if self.acid is not None:
+            if self.bodies is None:
+                raise ValueError(
+                    "Config.acid needs Config.bodies (the reaction acts on the bodies' surfaces)"
+                )
+            for field in self.acid.reaction.fields:
+                if field not in names:
+                    raise ValueError(
+                        f"Config.acid.reaction names field {field!r}, but the fields are {names}"
+                    )
         if self.erosion is not None and self.bodies is None:
             raise ValueError("Config.erosion needs Config.bodies (erosion acts on the bodies' surfaces)")
         if self.bodies is not None and len(self.bodies.shape) != g.ndim:
@@ -143,10 +159,15 @@ class Config:
         return tuple(s.name for s in self.scalars)
 
     @property
-    def moves_surfaces(self) -> bool:
-        """Whether the step moves the bodies' level sets (a normal speed or a phenomenon acts)."""
+    def moves_surfaces_by_flow(self) -> bool:
+        """Whether a body speed, erosion or deposition moves the bodies' level sets."""
         deposits = self.sediment is not None and bool(self.sediment.ground)
         return self.bodies is not None and (self.bodies.move_surfaces or self.erosion is not None or deposits)
+
+    @property
+    def moves_surfaces(self) -> bool:
+        """Whether the step moves the bodies' level sets (a normal speed or a phenomenon acts)."""
+        return self.moves_surfaces_by_flow or (self.bodies is not None and self.acid is not None)
 
 
 class Params(eqx.Module):
@@ -165,6 +186,7 @@ class Params(eqx.Module):
             grows it, equation 2), applied when ``Config.bodies.move_surfaces``.
         erosion: the erosion constants per body (paper 5.1), when ``Config.erosion``.
         sediment: the settling constants (paper 5.2), when ``Config.sediment``.
+        acid: the reaction constants (paper 5.3), when ``Config.acid``.
     """
 
     gravity: Float[Array, " d"]
@@ -178,6 +200,7 @@ class Params(eqx.Module):
     body_speed: Float[Array, " b"] | None = None
     erosion: erosion_law.ErosionParams | None = None
     sediment: sediment_law.SedimentParams | None = None
+    acid: acid_law.AcidParams | None = None
 
 
 class State(eqx.Module):
@@ -189,6 +212,8 @@ class State(eqx.Module):
         pressure: pressure (force/area when Params.density is in mass/length^3).
         t: time (time). dt: the step (time). step: the steps taken.
         pressure_iterations, pressure_residual: PCG iterations and relative residual of the last step.
+        diffusion_iterations, diffusion_residual: the largest iteration count and relative residual
+            of the last step's implicit viscosity and diffusion solves (0 when there are none).
         cfl: ``max|u| dt / dx`` of the last step's velocity.
         nan_step: per field (``"velocity"``, ``"pressure"``, then each scalar, then ``"bodies"``
             when there are bodies) the first step at which it held a NaN or infinity, or -1.
@@ -204,6 +229,8 @@ class State(eqx.Module):
     step: Int[Array, ""]
     pressure_iterations: Int[Array, ""]
     pressure_residual: Float[Array, ""]
+    diffusion_iterations: Int[Array, ""]
+    diffusion_residual: Float[Array, ""]
     cfl: Float[Array, ""]
     nan_step: Int[Array, " f"]
     bodies: solid.Bodies | None = None
@@ -248,7 +275,13 @@ def make_params(config: Config, **values) -> Params:
             sediment = sediment_law.make_params(dtype=dtype, **(sediment or {}))
     elif sediment is not None:
         raise ValueError("make_params: sediment needs Config.sediment")
-    known = sorted(defaults) + ["body_speed", "erosion", "kappa", "sediment", "sources"]
+    acid = values.pop("acid", None)
+    if config.acid is not None:
+        if not isinstance(acid, acid_law.AcidParams):
+            acid = acid_law.make_params(config.bodies.capacity, dtype=dtype, **(acid or {}))
+    elif acid is not None:
+        raise ValueError("make_params: acid needs Config.acid")
+    known = sorted(defaults) + ["acid", "body_speed", "erosion", "kappa", "sediment", "sources"]
     for k in values:
         if k not in defaults and k != "body_speed":
             raise ValueError(f"make_params: unknown parameter {k!r}; known: {known}")
@@ -271,7 +304,7 @@ def make_params(config: Config, **values) -> Params:
         defaults["body_speed"] = jnp.broadcast_to(defaults["body_speed"], (config.bodies.capacity,))
     if defaults["gravity"].shape != (g.ndim,):
         raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
-    return Params(kappa=kappa, sources=sources, erosion=erosion, sediment=sediment, **defaults)
+    return Params(kappa=kappa, sources=sources, erosion=erosion, sediment=sediment, acid=acid, **defaults)
 
 
 def make_state(
@@ -317,6 +350,8 @@ def make_state(
         step=jnp.asarray(0, jnp.int32),
         pressure_iterations=jnp.asarray(0, jnp.int32),
         pressure_residual=jnp.asarray(0.0, dtype),
+        diffusion_iterations=jnp.asarray(0, jnp.int32),
+        diffusion_residual=jnp.asarray(0.0, dtype),
         cfl=jnp.asarray(0.0, dtype),
         nan_step=jnp.full((len(field_names(config)),), -1, jnp.int32),
         bodies=bodies,
@@ -411,10 +446,19 @@ def step(state: State, params: Params, config: Config) -> State:
     u = bc.fix_normal_velocity(u, g, bcs)
 
     # Viscosity.
+    solves = []  # statistics of the implicit viscosity and diffusion solves
     if config.viscosity:
-        u, _ = diffuse_velocity(
-            u, params.viscosity * dt, g, bcs, fractions, config.viscosity_theta, config.diffusion_rtol
+        u, vstats = diffuse_velocity(
+            u,
+            params.viscosity * dt,
+            g,
+            bcs,
+            fractions,
+            config.viscosity_theta,
+            config.diffusion_rtol,
+            config.diffusion_max_iterations,
         )
+        solves.append(vstats)
 
     # Pressure projection; the warm start is last step's pressure in the new step's units.
     share = 0.5 if config.pressure_predictor else 1.0
@@ -425,7 +469,7 @@ def step(state: State, params: Params, config: Config) -> State:
     # Diffusion of each field.
     for field in config.scalars:
         if field.diffuse:
-            scalars[field.name], _ = diffuse_scalar(
+            scalars[field.name], dstats = diffuse_scalar(
                 scalars[field.name],
                 params.kappa[field.name] * dt,
                 g,
@@ -434,7 +478,9 @@ def step(state: State, params: Params, config: Config) -> State:
                 field.name,
                 config.diffusion_theta,
                 config.diffusion_rtol,
+                config.diffusion_max_iterations,
             )
+            solves.append(dstats)
 
     # Settling of the suspended mass (10): a conservative flux through the open faces.
     sed = config.sediment
@@ -446,7 +492,14 @@ def step(state: State, params: Params, config: Config) -> State:
     # Surfaces of the bodies: equation (2) with the normal speeds, then reinitialisation.
     levelset_cfl = state.levelset_cfl
     settings = config.bodies
-    if bodies is not None and config.moves_surfaces:
+    if bodies is not None and config.acid is not None:
+        # strong acid (5.3): the reaction moves the surfaces in a split step of its own, so that
+        # the acid, heat and gas it exchanges match the metal it dissolved exactly
+        speed = acid_law.surface_speed(bodies, scalars, g, params.acid, config.acid)
+        before = bodies
+        bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings)
+        scalars, _ = acid_law.exchange(before, bodies, scalars, g, params.acid, config.acid)
+    if bodies is not None and config.moves_surfaces_by_flow:
         d = g.ndim
         speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + (1,) * d), bodies.phi.shape)
         if config.erosion is not None:
@@ -459,17 +512,18 @@ def step(state: State, params: Params, config: Config) -> State:
                 bodies, scalars[sed.field], params.gravity, g, params.sediment, sed
             )
         before = bodies
-        bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings, velocity)
+        bodies, cfl_flow = solid.advance_surfaces(bodies, speed, dt, settings, velocity)
+        levelset_cfl = cfl_flow if config.acid is None else jnp.maximum(levelset_cfl, cfl_flow)
         if sed is not None and sed.exchange:
             # what the bodies lost goes into suspension, what they gained comes out of it
             scalars[sed.field] = sediment_law.exchange_mass(before, bodies, scalars[sed.field], g, sed)
-        if settings.reinit_every:
-            bodies = jax.lax.cond(
-                (state.step + 1) % settings.reinit_every == 0,
-                lambda b: solid.reinitialise(b, settings.reinit_iterations, settings.scheme),
-                lambda b: b,
-                bodies,
-            )
+    if bodies is not None and config.moves_surfaces and settings.reinit_every:
+        bodies = jax.lax.cond(
+            (state.step + 1) % settings.reinit_every == 0,
+            lambda b: solid.reinitialise(b, settings.reinit_iterations, settings.scheme),
+            lambda b: b,
+            bodies,
+        )
 
     k = state.step + 1
     fields = (u, pressure) + tuple(scalars[n] for n in config.scalar_names)
@@ -491,11 +545,19 @@ def step(state: State, params: Params, config: Config) -> State:
         step=k,
         pressure_iterations=pstats["num_steps"].astype(jnp.int32),
         pressure_residual=pstats["residual"].astype(dtype),
+        diffusion_iterations=_worst(solves, "num_steps", jnp.int32),
+        diffusion_residual=_worst(solves, "residual", dtype),
         cfl=max_speed(state.u) * dt / g.min_spacing,
         nan_step=nan_step,
         bodies=bodies,
         levelset_cfl=levelset_cfl,
     )
+
+
+def _worst(solves, key, dtype):
+    if not solves:
+        return jnp.zeros((), dtype)
+    return jnp.max(jnp.stack([jnp.asarray(st[key]).astype(dtype) for st in solves]))
 
 
 def make_step(config: Config):

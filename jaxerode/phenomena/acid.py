@@ -1,0 +1,189 @@
+"""Strong acid, paper 5.3, equations (13)-(17): a first-order surface reaction that dissolves a
+metal body, consumes acid, releases heat and gas.
+
+The reaction (the paper's Mg + 2 HCl -> MgCl2 + H2 + q, or any first-order surface reaction given
+as a stoichiometry table: baking soda in acid, sodium in water) runs at each reactive body's
+surface at the rate, per unit surface area,
+
+    R = A exp(-B / T) [acid]        (moles of metal per area per time; equations 13-15)
+
+with ``[acid]`` (moles per volume) and ``T`` (temperature units, absolute) sampled one fluid cell
+outside the surface, ``A`` a surface rate constant (length/time) and ``B`` the activation
+temperature ``E_a / R_gas``. Units, which the paper's ``u = -(d[Mg]/dt) n`` leaves mixed:
+
+* the surface moves inward at ``R M / rho`` (length/time), ``M`` the metal's molar mass and ``rho``
+  the body's density field at that cell (mass per volume), so a less dense part of an
+  inhomogeneous body dissolves faster and the metal mass lost is ``R M`` per area per time;
+* per mole of metal the acid field loses ``nu_acid`` moles (16; 2 for HCl), each product field gains
+  its coefficient (H2 into the gas field: 1), and the temperature field gains ``q / c`` per mole
+  per volume (17), ``q`` the heat of reaction (energy per mole) and ``c`` the fluid's volumetric
+  heat capacity (energy per volume per temperature unit).
+
+Exchange is exact: the reaction moves the surface in a step of its own (operator splitting), and
+the moles that reacted are the body's mass change ``rho (H(phi_new) - H(phi_old)) dV / M`` per
+body cell (the smoothed Heaviside of the mass properties), given to the fluid one fluid cell
+outside the surface by the transpose of linear interpolation (see ``sediment.exchange_mass``). So
+acid consumed and metal removed keep the stoichiometric ratio to roundoff, whatever the level set
+does. Thermal diffusion is the temperature field's own kappa.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .. import bodies as solid
+from ..grid import Grid
+from .sediment import outside_points, sample_cells, splat_cells
+
+
+@dataclasses.dataclass(frozen=True)
+class Reaction:
+    """A first-order surface reaction as data (the stoichiometry table).
+
+    Attributes:
+        acid: the field of the reactant that the rate is first order in (moles/volume).
+        acid_per_metal: moles of it consumed per mole of metal (2 for Mg + 2 HCl).
+        products: ``((field, moles per mole of metal), ...)``, e.g. ``(("gas", 1.0),)`` for H2.
+        temperature: the temperature field (absolute units), or None for a fixed ``T``.
+    """
+
+    acid: str = "acid"
+    acid_per_metal: float = 2.0
+    products: tuple[tuple[str, float], ...] = (("gas", 1.0),)
+    temperature: str | None = "temperature"
+
+    def __post_init__(self):
+        object.__setattr__(self, "products", tuple((str(f), float(n)) for f, n in self.products))
+        if not self.acid_per_metal > 0:
+            raise ValueError(f"Reaction.acid_per_metal must be positive, got {self.acid_per_metal!r}")
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        extra = () if self.temperature is None else (self.temperature,)
+        return (self.acid,) + tuple(f for f, _ in self.products) + extra
+
+
+@dataclasses.dataclass(frozen=True)
+class AcidConfig:
+    """Static acid settings.
+
+    Attributes:
+        reaction: the stoichiometry table.
+        distance: where concentration and temperature are sampled and exchange happens, in fluid
+            cells outside the surface.
+        band: body cells either side of the surface where the speed is computed.
+    """
+
+    reaction: Reaction = Reaction()
+    distance: float = 1.0
+    band: float = 3.0
+
+    def __post_init__(self):
+        for name in ("distance", "band"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"AcidConfig.{name} must be positive, got {getattr(self, name)!r}")
+
+
+class AcidParams(eqx.Module):
+    """The reaction constants (all differentiable).
+
+    Attributes:
+        A: ``(capacity,)`` Arrhenius constant of each body's surface (length/time); 0 = inert.
+        B: ``(capacity,)`` activation temperature (temperature units).
+        molar_mass: ``(capacity,)`` molar mass of the metal (mass/mole).
+        heat: heat of reaction q per mole of metal (energy/mole).
+        heat_capacity: volumetric heat capacity of the fluid (energy/(volume temperature)).
+        temperature: the temperature used where ``Reaction.temperature`` is None.
+    """
+
+    A: Float[Array, " b"]
+    B: Float[Array, " b"]
+    molar_mass: Float[Array, " b"]
+    heat: Float[Array, ""]
+    heat_capacity: Float[Array, ""]
+    temperature: Float[Array, ""]
+
+
+def make_params(
+    capacity: int, A=0.0, B=0.0, molar_mass=1.0, heat=0.0, heat_capacity=1.0, temperature=300.0, dtype=None
+) -> AcidParams:
+    """AcidParams with ``A``, ``B`` and ``molar_mass`` broadcast to ``capacity`` bodies."""
+    dtype = jnp.result_type(float) if dtype is None else dtype
+
+    def per_body(v, name):
+        v = jnp.asarray(v, dtype)
+        if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != capacity):
+            raise ValueError(f"acid.{name} must be a number or {capacity} numbers, got shape {v.shape}")
+        return jnp.broadcast_to(v, (capacity,))
+
+    def scalar(v, name):
+        v = jnp.asarray(v, dtype)
+        if v.shape != ():
+            raise ValueError(f"acid.{name} must be a number, got shape {v.shape}")
+        return v
+
+    return AcidParams(
+        per_body(A, "A"),
+        per_body(B, "B"),
+        per_body(molar_mass, "molar_mass"),
+        scalar(heat, "heat"),
+        scalar(heat_capacity, "heat_capacity"),
+        scalar(temperature, "temperature"),
+    )
+
+
+def rate_constant(A, B, T):
+    """Arrhenius ``k = A exp(-B / T)`` (equation 14; A's units), ``T`` clipped above zero."""
+    return A * jnp.exp(-B / jnp.maximum(T, 1e-12))
+
+
+def surface_speed(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig):
+    """Normal speed ``-R M / rho`` (world length/time) at the body cells near each surface, 0 elsewhere.
+
+    ``R = A exp(-B/T) [acid]`` with acid and temperature sampled one fluid cell outside the surface.
+    """
+    d = bodies.ndim
+    pad = (1,) * d
+    points, _ = outside_points(bodies, config.distance * grid.min_spacing)
+    acid = jnp.maximum(sample_cells(scalars[config.reaction.acid], grid, points), 0.0)
+    if config.reaction.temperature is None:
+        temp = params.temperature
+    else:
+        temp = sample_cells(scalars[config.reaction.temperature], grid, points)
+    k = rate_constant(params.A.reshape((-1,) + pad), params.B.reshape((-1,) + pad), temp)
+    moles = k * acid  # per area per time
+    speed = moles * params.molar_mass.reshape((-1,) + pad) / jnp.maximum(bodies.density, 1e-30)
+    h = jnp.min(bodies.spacing, axis=1).reshape((-1,) + pad)
+    near = (jnp.abs(bodies.phi) < config.band * h) & bodies.active.reshape((-1,) + pad)
+    return jnp.where(near, -speed, 0.0)
+
+
+def exchange(
+    before: solid.Bodies, after: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig
+):
+    """Consume acid, add products and heat for the metal that dissolved between ``before`` and
+    ``after`` (equations 16-17), exactly in the stoichiometric ratio. Returns the new fields and
+    the moles of metal that reacted in each body, ``(capacity,)``."""
+    d = before.ndim
+    pad = (1,) * d
+    cell = jnp.prod(before.spacing, axis=1) * before.frame.scale**d
+    h_old = jax.vmap(solid.inside_fraction)(before.phi, before.spacing)
+    h_new = jax.vmap(solid.inside_fraction)(after.phi, after.spacing)
+    mass = before.density * (h_old - h_new) * cell.reshape((-1,) + pad)
+    moles = jnp.where(before.active.reshape((-1,) + pad), mass / params.molar_mass.reshape((-1,) + pad), 0.0)
+    points, _ = outside_points(after, config.distance * grid.min_spacing)
+    dtype = scalars[config.reaction.acid].dtype
+    per_volume = splat_cells(moles, grid, points, dtype) / grid.cell_volume
+    out = dict(scalars)
+    r = config.reaction
+    out[r.acid] = out[r.acid] - r.acid_per_metal * per_volume
+    for field, nu in r.products:
+        out[field] = out[field] + nu * per_volume
+    if r.temperature is not None:
+        out[r.temperature] = out[r.temperature] + params.heat / params.heat_capacity * per_volume
+    return out, jnp.sum(moles, axis=tuple(range(1, d + 1)))

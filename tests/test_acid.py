@@ -1,0 +1,178 @@
+"""Strong acid (paper 5.3, equations 13-17): corrosion of a slab against the rate law with acid
+depletion, the Arrhenius temperature dependence, stoichiometry, and gradients."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxerode as je
+from jaxerode import bodies as B
+from jaxerode.phenomena import acid as A
+
+H = 1.0 / 64
+# fluid: x in [0, 0.25] (periodic), y in [0, 2]: a tall bath, because implicit diffusion counts a
+# cell cut by the surface as a whole cell of bath, which at y in [0, 1] made the bath 2% too large
+SHAPE = (16, 128)
+NB = (16, 32)  # body grid: the same x range, y in [0, 0.5]
+YS = 19.5 * H  # slab surface, through the centre of fluid cell row 19
+WIDTH = 0.25
+V0 = WIDTH * (2.0 - YS)
+MOLAR, RHO = 1.0, 4.5
+NU = 2.0
+B_ACT = 2000.0
+
+
+@functools.cache
+def _bath(fixed_temperature=True, steps=50):
+    g = je.Grid(SHAPE, H, periodic=(True, False))
+    sides = ((je.Side("periodic"), je.Side("periodic")), (je.Side(), je.Side()))
+    reaction = A.Reaction(
+        acid="acid",
+        acid_per_metal=NU,
+        products=(("gas", 1.0),),
+        temperature=None if fixed_temperature else "temperature",
+    )
+    fields = (je.ScalarField("acid"), je.ScalarField("gas"), je.ScalarField("temperature"))
+    cfg = je.Config(
+        g,
+        sides,
+        scalars=fields,
+        bodies=B.BodySettings(capacity=1, shape=NB, reinit_every=10),
+        acid=A.AcidConfig(reaction=reaction),
+        advection="semi_lagrangian",
+        diffusion_rtol=1e-10,
+    )
+    c = [(np.arange(n) + 0.5) * H for n in NB]
+    x = np.stack(np.meshgrid(*c, indexing="ij"), -1)
+    bodies, _ = B.add_body(B.empty(1, NB), x[..., 1] - YS, H, density=RHO)
+    y = np.asarray(g.cell_centres()[..., 1])
+    acid0 = np.where(y > YS + 0.5 * H, 1.0, 0.0) + np.where(np.abs(y - YS) < 1e-9, 0.5, 0.0)
+    state = je.make_state(cfg, scalars={"acid": acid0, "temperature": 300.0}, dt=0.02, bodies=bodies)
+    run = jax.jit(lambda s, p: je.rollout(s, p, cfg, steps))
+    return cfg, state, run
+
+
+def _analytic(k, t_end, steps=20000):
+    """The rate law with depletion in a well-mixed bath: dN/dt = -nu k C S, dd/dt = (M / rho) k C,
+    C = N / (V0 + S d). Returns the depth corroded and the moles of acid left (RK4)."""
+
+    def f(y):
+        n, d = y
+        c = n / (V0 + WIDTH * d)
+        return np.array([-NU * k * c * WIDTH, MOLAR / RHO * k * c])
+
+    y = np.array([V0, 0.0])
+    dt = t_end / steps
+    for _ in range(steps):
+        k1 = f(y)
+        k2 = f(y + 0.5 * dt * k1)
+        k3 = f(y + 0.5 * dt * k2)
+        k4 = f(y + dt * k3)
+        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return y[1], y[0]
+
+
+def _depth(bodies):
+    phi = np.asarray(bodies.phi[0, 8])
+    j = int(np.argmax(phi > 0))
+    return YS - (j - 1 + 0.5 + phi[j - 1] / (phi[j - 1] - phi[j])) * H
+
+
+def _params(cfg, temperature, a=90.0, heat=0.0):
+    return je.make_params(
+        cfg,
+        kappa={"acid": 200.0, "gas": 0.0, "temperature": 0.0},  # well stirred
+        acid=dict(A=a, B=B_ACT, molar_mass=MOLAR, heat=heat, heat_capacity=1.0, temperature=temperature),
+    )
+
+
+def test_slab_corrodes_as_the_rate_law_with_depletion():
+    """A flat metal slab in a still, well-stirred (fast-diffusing) acid bath at a fixed temperature:
+    the depth corroded after t = 1 matches the rate law with acid depletion within 2%, with about
+    30% of the acid used up; acid consumed and metal removed keep the 2:1 ratio within 1%, and the
+    gas produced is one mole per mole of metal."""
+    cfg, state, run = _bath()
+    params = _params(cfg, 350.0)
+    out = run(state, params)
+    k = 90.0 * np.exp(-B_ACT / 350.0)
+    depth, acid_left = _analytic(k, 1.0)
+    assert 0.2 < 1 - acid_left / V0 < 0.4  # depletion matters
+    assert _depth(out.bodies) == pytest.approx(depth, rel=0.02)
+    cell = H * H
+    acid_used = float(jnp.sum(state.scalars["acid"] - out.scalars["acid"])) * cell
+    metal = (
+        float(B.mass_properties(state.bodies).mass[0]) - float(B.mass_properties(out.bodies).mass[0])
+    ) / MOLAR
+    assert acid_used / metal == pytest.approx(NU, rel=0.01)
+    assert float(jnp.sum(out.scalars["gas"])) * cell == pytest.approx(metal, rel=0.01)
+    assert acid_used == pytest.approx(V0 - acid_left, rel=0.02)
+
+
+def test_arrhenius_temperature_dependence():
+    """Only T changes: the metal removed over a short run (depletion under 2%) changes by
+    exp(-B/T2 + B/T1) within 1%."""
+    cfg, state, _ = _bath()
+    short = jax.jit(lambda s, p: je.rollout(s, p, cfg, 5))
+    removed = []
+    for temperature in (300.0, 350.0):
+        out = short(state, _params(cfg, temperature))
+        removed.append(float(jnp.sum(out.scalars["gas"])))
+    assert removed[1] / removed[0] == pytest.approx(np.exp(-B_ACT / 350.0 + B_ACT / 300.0), rel=0.01)
+
+
+def test_heat_of_reaction_warms_the_acid():
+    """With heat release on (temperature field, no thermal diffusion): the heat added is q per mole
+    of metal over the heat capacity, exactly (equation 17)."""
+    cfg, state, _ = _bath(fixed_temperature=False, steps=10)
+    out = jax.jit(lambda s, p: je.rollout(s, p, cfg, 10))(state, _params(cfg, 300.0, a=200.0, heat=5.0))
+    cell = H * H
+    heat = float(jnp.sum(out.scalars["temperature"] - state.scalars["temperature"])) * cell
+    moles = float(jnp.sum(out.scalars["gas"])) * cell
+    assert moles > 0
+    assert heat == pytest.approx(5.0 * moles, rel=1e-9)
+
+
+def test_gradients_wrt_arrhenius_constants():
+    """d(loss)/d(A, B) through 10 coupled steps with heat release and thermal feedback: reverse and
+    forward mode against float64 central differences (relative 1e-4)."""
+    cfg, state, _ = _bath(fixed_temperature=False, steps=10)
+    weight = jnp.asarray(np.linspace(1.0, 2.0, NB[1]))
+
+    def loss(theta):
+        a, b = theta
+        p = je.make_params(
+            cfg,
+            kappa={"acid": 1.0, "gas": 0.0, "temperature": 0.1},
+            acid=dict(A=a, B=b, molar_mass=MOLAR, heat=3.0, heat_capacity=1.0, temperature=300.0),
+        )
+        out = je.rollout(state, p, cfg, 10, chunk=5)
+        return jnp.sum(out.bodies.phi[0] * weight) + jnp.sum(out.scalars["acid"] ** 2)
+
+    theta0 = jnp.array([200.0, 1500.0])
+    f = jax.jit(loss)
+    rev = jax.jit(jax.grad(loss))(theta0)
+    for i in range(2):
+        e = jnp.zeros(2).at[i].set(1.0)
+        h = 1e-6 * float(theta0[i])
+        fd = (f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h)
+        fwd = jax.jvp(f, (theta0,), (e,))[1]
+        assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
+        assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
+
+
+def test_acid_config_checks():
+    g = je.Grid((8, 8), 1.0 / 8)
+    with pytest.raises(ValueError, match="Config.acid needs Config.bodies"):
+        je.Config(g, scalars=(je.ScalarField("acid"),), acid=A.AcidConfig())
+    with pytest.raises(ValueError, match="field 'gas'"):
+        je.Config(
+            g,
+            scalars=(je.ScalarField("acid"), je.ScalarField("temperature")),
+            bodies=B.BodySettings(capacity=1, shape=(8, 8)),
+            acid=A.AcidConfig(),
+        )
+    with pytest.raises(ValueError, match="acid.A"):
+        A.make_params(2, A=[1.0, 2.0, 3.0])
