@@ -176,3 +176,47 @@ def test_acid_config_checks():
         )
     with pytest.raises(ValueError, match="acid.A"):
         A.make_params(2, A=[1.0, 2.0, 3.0])
+
+
+def test_thermal_feedback_roughens_a_bumpy_surface():
+    """Large B, heat released, little thermal diffusion: heat gathers in the pits, the reaction runs
+    faster there, and a bumpy 2D surface gets rougher (its perimeter grows); with fast thermal
+    diffusion the same surface does not (paper Figure 6's pitting)."""
+    from skimage import measure
+
+    n = 32
+    g = je.Grid((n, n), 1.0 / n, periodic=(True, False))
+    sides = ((je.Side("periodic"), je.Side("periodic")), (je.Side(), je.Side()))
+    fields = (je.ScalarField("acid"), je.ScalarField("gas", diffuse=False), je.ScalarField("temperature"))
+    nb = (32, 24)
+    cfg = je.Config(
+        g,
+        sides,
+        scalars=fields,
+        bodies=B.BodySettings(capacity=1, shape=nb, reinit_every=5, reinit_iterations=8),
+        acid=A.AcidConfig(),
+        advection="semi_lagrangian",
+    )
+    c = [(np.arange(m) + 0.5) / n for m in nb]
+    x = np.stack(np.meshgrid(*c, indexing="ij"), -1)
+    surface = 0.35 + 0.03 * np.sin(6 * np.pi * x[..., 0]) + 0.015 * np.sin(10 * np.pi * x[..., 0] + 1)
+    bodies, _ = B.add_body(B.empty(1, nb), x[..., 1] - surface, 1.0 / n)
+    bodies = B.reinitialise(bodies, 20)
+    state = je.make_state(cfg, scalars={"acid": 1.0, "temperature": 300.0}, dt=0.01, bodies=bodies)
+    run = jax.jit(lambda s, p: je.rollout(s, p, cfg, 100))
+
+    def perimeter(b):
+        curves = measure.find_contours(np.asarray(b.phi[0]), 0.0)
+        return sum(np.sum(np.linalg.norm(np.diff(k, axis=0), axis=1)) for k in curves) / n
+
+    p0 = perimeter(state.bodies)
+    grown = {}
+    for kappa_t in (1e-4, 1.0):
+        params = je.make_params(
+            cfg,
+            kappa={"acid": 20.0, "temperature": kappa_t},
+            acid=dict(A=0.2 * np.exp(10.0), B=3000.0, molar_mass=0.5, heat=20.0, heat_capacity=1.0),
+        )
+        grown[kappa_t] = perimeter(run(state, params).bodies) / p0 - 1
+    assert grown[1e-4] > 0.03, grown
+    assert grown[1e-4] > grown[1.0] + 0.03, grown
