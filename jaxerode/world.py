@@ -29,6 +29,7 @@ from .fluid.advect import SCHEMES, advect_cells, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, project, subtract_gradient
 from .grid import Grid, cells_to_faces
 from .phenomena import acid as acid_law
+from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .shapes import Obstacle
@@ -76,6 +77,7 @@ class Config:
         erosion: erosion settings (paper 5.1; needs bodies; constants in ``Params.erosion``), or None.
         sediment: sedimentation settings (paper 5.2; constants in ``Params.sediment``), or None.
         acid: strong-acid reaction settings (paper 5.3; needs bodies; constants in ``Params.acid``).
+        bubbles: passive bubbles born from the reaction's gas (paper 7; needs acid), or None.
     """
 
     grid: Grid
@@ -98,6 +100,7 @@ class Config:
     erosion: erosion_law.ErosionConfig | None = None
     sediment: sediment_law.SedimentConfig | None = None
     acid: acid_law.AcidConfig | None = None
+    bubbles: bubble_law.BubbleConfig | None = None
 
     def __post_init__(self):
         g = self.grid
@@ -147,6 +150,16 @@ class Config:
                     raise ValueError(
                         f"Config.acid.reaction names field {field!r}, but the fields are {names}"
                     )
+        if self.bubbles is not None:
+            if self.acid is None:
+                raise ValueError(
+                    "Config.bubbles needs Config.acid (bubbles are born from the reaction's gas)"
+                )
+            products = [f for f, _ in self.acid.reaction.products]
+            if self.bubbles.gas not in products:
+                raise ValueError(
+                    f"Config.bubbles.gas is {self.bubbles.gas!r}, but the reaction's products are {products}"
+                )
         if self.erosion is not None and self.bodies is None:
             raise ValueError("Config.erosion needs Config.bodies (erosion acts on the bodies' surfaces)")
         if self.bodies is not None and len(self.bodies.shape) != g.ndim:
@@ -187,6 +200,7 @@ class Params(eqx.Module):
         erosion: the erosion constants per body (paper 5.1), when ``Config.erosion``.
         sediment: the settling constants (paper 5.2), when ``Config.sediment``.
         acid: the reaction constants (paper 5.3), when ``Config.acid``.
+        bubble_rise_speed: rise velocity of bubbles relative to the fluid (length/time).
     """
 
     gravity: Float[Array, " d"]
@@ -201,6 +215,7 @@ class Params(eqx.Module):
     erosion: erosion_law.ErosionParams | None = None
     sediment: sediment_law.SedimentParams | None = None
     acid: acid_law.AcidParams | None = None
+    bubble_rise_speed: Float[Array, ""] | None = None
 
 
 class State(eqx.Module):
@@ -218,6 +233,7 @@ class State(eqx.Module):
         nan_step: per field (``"velocity"``, ``"pressure"``, then each scalar, then ``"bodies"``
             when there are bodies) the first step at which it held a NaN or infinity, or -1.
         bodies: the solid bodies (level sets, densities, frames), or None.
+        bubbles: the bubble particles, or None.
         levelset_cfl: the level-set CFL number of the last step's surface motion.
     """
 
@@ -235,6 +251,7 @@ class State(eqx.Module):
     nan_step: Int[Array, " f"]
     bodies: solid.Bodies | None = None
     levelset_cfl: Float[Array, ""] | None = None
+    bubbles: bubble_law.Bubbles | None = None
 
 
 def field_names(config: Config) -> tuple[str, ...]:
@@ -281,6 +298,10 @@ def make_params(config: Config, **values) -> Params:
             acid = acid_law.make_params(config.bodies.capacity, dtype=dtype, **(acid or {}))
     elif acid is not None:
         raise ValueError("make_params: acid needs Config.acid")
+    if config.bubbles is not None:
+        defaults["bubble_rise_speed"] = 0.1
+    elif "bubble_rise_speed" in values:
+        raise ValueError("make_params: bubble_rise_speed needs Config.bubbles")
     known = sorted(defaults) + ["acid", "body_speed", "erosion", "kappa", "sediment", "sources"]
     for k in values:
         if k not in defaults and k != "body_speed":
@@ -356,6 +377,7 @@ def make_state(
         nan_step=jnp.full((len(field_names(config)),), -1, jnp.int32),
         bodies=bodies,
         levelset_cfl=None if settings is None else jnp.asarray(0.0, dtype),
+        bubbles=None if config.bubbles is None else bubble_law.make_bubbles(config.bubbles, g.ndim, dtype),
     )
 
 
@@ -492,13 +514,28 @@ def step(state: State, params: Params, config: Config) -> State:
     # Surfaces of the bodies: equation (2) with the normal speeds, then reinitialisation.
     levelset_cfl = state.levelset_cfl
     settings = config.bodies
+    bubbles = state.bubbles
     if bodies is not None and config.acid is not None:
         # strong acid (5.3): the reaction moves the surfaces in a split step of its own, so that
         # the acid, heat and gas it exchanges match the metal it dissolved exactly
         speed = acid_law.surface_speed(bodies, scalars, g, params.acid, config.acid)
         before = bodies
         bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings)
-        scalars, _ = acid_law.exchange(before, bodies, scalars, g, params.acid, config.acid)
+        scalars, moles, sites = acid_law.exchange(before, bodies, scalars, g, params.acid, config.acid)
+        if config.bubbles is not None:
+            gas = sum(nu for f, nu in config.acid.reaction.products if f == config.bubbles.gas)
+            bubbles = bubble_law.update(
+                state.bubbles,
+                gas * moles,
+                sites,
+                u,
+                g,
+                bcs,
+                params.gravity,
+                params.bubble_rise_speed,
+                dt,
+                config.bubbles,
+            )
     if bodies is not None and config.moves_surfaces_by_flow:
         d = g.ndim
         speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + (1,) * d), bodies.phi.shape)
@@ -551,6 +588,7 @@ def step(state: State, params: Params, config: Config) -> State:
         nan_step=nan_step,
         bodies=bodies,
         levelset_cfl=levelset_cfl,
+        bubbles=bubbles,
     )
 
 

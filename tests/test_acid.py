@@ -220,3 +220,66 @@ def test_thermal_feedback_roughens_a_bumpy_surface():
         grown[kappa_t] = perimeter(run(state, params).bodies) / p0 - 1
     assert grown[1e-4] > 0.03, grown
     assert grown[1e-4] > grown[1.0] + 0.03, grown
+
+
+def test_bubbles_born_in_proportion_to_gas_and_rise():
+    """Bubbles (paper 7): one per gas_per_bubble moles produced (the remainder kept for later), born
+    one fluid cell outside the surface, rising at the rise speed through still fluid, and gone once
+    they leave the domain; the State carries them without touching the differentiable fields."""
+    from jaxerode.phenomena import bubbles as bub
+
+    g = je.Grid((16, 32), 1.0 / 32, periodic=(True, False))
+    sides = ((je.Side("periodic"), je.Side("periodic")), (je.Side(), je.Side("open")))
+    nb = (16, 16)
+    fields = (je.ScalarField("acid"), je.ScalarField("gas", diffuse=False))
+    cfg = je.Config(
+        g,
+        sides,
+        scalars=fields,
+        bodies=B.BodySettings(capacity=1, shape=nb, reinit_every=0),
+        acid=A.AcidConfig(reaction=A.Reaction(temperature=None)),
+        bubbles=bub.BubbleConfig(capacity=512, gas_per_bubble=2e-4, births_per_step=64),
+        advection="semi_lagrangian",
+    )
+    c = [(np.arange(m) + 0.5) / 32 for m in nb]
+    x = np.stack(np.meshgrid(*c, indexing="ij"), -1)
+    bodies, _ = B.add_body(B.empty(1, nb), x[..., 1] - 0.2, 1.0 / 32)
+    state = je.make_state(cfg, scalars={"acid": 1.0}, dt=0.01, bodies=bodies)
+    params = je.make_params(
+        cfg, gravity=[0.0, -9.81], kappa={"acid": 1.0}, acid=dict(A=0.5, B=0.0), bubble_rise_speed=2.0
+    )
+    out = jax.jit(lambda s: je.rollout(s, params, cfg, 20))(state)
+    b = out.bubbles
+    produced = float(jnp.sum(out.scalars["gas"])) / 32**2
+    assert int(b.born) == int(np.floor(produced / 2e-4 + 1e-9))
+    assert float(b.pending) == pytest.approx(produced - int(b.born) * 2e-4, abs=1e-12)
+    alive = np.asarray(b.alive)
+    assert alive.sum() > 0 and int(b.dropped) == 0
+    # the newest bubbles sit about one fluid cell above the current surface (jittered by half a cell)
+    surface = float(np.mean(_zero_crossing(out.bodies)))
+    newest = np.asarray(b.age) == np.min(np.asarray(b.age)[alive])
+    y_new = np.asarray(b.x[alive & newest, 1])
+    assert np.all(np.abs(y_new - (surface + 1.0 / 32)) < 0.6 / 32 + 2.0 * 0.01)
+    # with the reaction off, each bubble rises by rise_speed * dt per step through the still fluid
+    off = params.__class__(**{**vars(params), "acid": eqx_acid_off(params)})
+    step = jax.jit(lambda s: je.step(s, off, cfg))
+    after = step(out)
+    moved = np.asarray(after.bubbles.x[alive, 1] - b.x[alive, 1])
+    np.testing.assert_allclose(moved, 2.0 * 0.01, atol=1e-9)
+    # and they leave through the open top
+    later = jax.jit(lambda s: je.rollout(s, off, cfg, 60))(after)
+    assert int(np.asarray(later.bubbles.alive).sum()) == 0
+
+
+def _zero_crossing(bodies):
+    phi = np.asarray(bodies.phi[0])
+    heights = []
+    for col in phi:
+        j = int(np.argmax(col > 0))
+        heights.append((j - 1 + 0.5 + col[j - 1] / (col[j - 1] - col[j])) / 32)
+    return np.asarray(heights)
+
+
+def eqx_acid_off(params):
+    """The same constants with the reaction switched off (A = 0)."""
+    return A.AcidParams(**{**vars(params.acid), "A": jnp.zeros_like(params.acid.A)})

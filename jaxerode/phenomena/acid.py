@@ -167,8 +167,9 @@ def exchange(
     before: solid.Bodies, after: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig
 ):
     """Consume acid, add products and heat for the metal that dissolved between ``before`` and
-    ``after`` (equations 16-17), exactly in the stoichiometric ratio. Returns the new fields and
-    the moles of metal that reacted in each body, ``(capacity,)``."""
+    ``after`` (equations 16-17), exactly in the stoichiometric ratio. Returns the new fields, the
+    moles of metal that reacted at each body cell ``(capacity, *shape)`` and the world points
+    where they were exchanged ``(capacity, *shape, d)``."""
     d = before.ndim
     pad = (1,) * d
     cell = jnp.prod(before.spacing, axis=1) * before.frame.scale**d
@@ -186,4 +187,4 @@ def exchange(
         out[field] = out[field] + nu * per_volume
     if r.temperature is not None:
         out[r.temperature] = out[r.temperature] + params.heat / params.heat_capacity * per_volume
-    return out, jnp.sum(moles, axis=tuple(range(1, d + 1)))
+    return out, moles, points
