@@ -58,41 +58,53 @@ class PCG(lx.AbstractLinearSolver):
         anorm = options.get("anorm")
         eps = jnp.finfo(b.dtype).eps
 
-        def threshold(y):
+        def threshold(yy):
             if anorm is None:
                 return tol
-            return jnp.maximum(tol, ATTAINABLE * eps * (anorm * jnp.sqrt(_dot(y, y)) + bnorm))
+            return jnp.maximum(tol, ATTAINABLE * eps * (anorm * jnp.sqrt(yy) + bnorm))
+
+        def norms(y, r):
+            # ||y|| only feeds the attainable-accuracy floor; each is computed once per step and
+            # carried to the loop's test.
+            return _dot(r, r), (jnp.zeros((), b.dtype) if anorm is None else _dot(y, y))
 
         r0 = b - operator.mv(y0)
         z0 = apply_m(r0)
         gamma0 = _dot(r0, z0)
 
         def cond(carry):
-            y, r, _, gamma, k = carry
-            return (jnp.sqrt(_dot(r, r)) > threshold(y)) & (k < self.max_steps) & (gamma > 0)
+            _, _, _, gamma, rr, yy, k = carry
+            return (jnp.sqrt(rr) > threshold(yy)) & (k < self.max_steps) & (gamma > 0)
 
         def body(carry):
-            y, r, p, gamma, k = carry
+            y, r, p, gamma, _, _, k = carry
             ap = operator.mv(p)
             alpha = gamma / _dot(p, ap)
             y = y + alpha * p
             r = r - alpha * ap
+            rr, yy = norms(y, r)
             # The recurrence drifts from the true residual in float32: recompute it every 25
             # steps, and whenever the recurrence claims convergence, so that the stopping test
             # (and the reported residual) is the true one.
-            refresh = ((k + 1) % 25 == 0) | (jnp.sqrt(_dot(r, r)) <= threshold(y))
-            r = lax.cond(refresh, lambda: b - operator.mv(y), lambda: r)
+            refresh = ((k + 1) % 25 == 0) | (jnp.sqrt(rr) <= threshold(yy))
+
+            def true_residual():
+                res = b - operator.mv(y)
+                return res, _dot(res, res)
+
+            r, rr = lax.cond(refresh, true_residual, lambda: (r, rr))
             z = apply_m(r)
             gamma_new = _dot(r, z)
             p = z + (gamma_new / gamma) * p
-            return y, r, p, gamma_new, k + 1
+            return y, r, p, gamma_new, rr, yy, k + 1
 
-        y, _, _, _, k = lax.while_loop(cond, body, (y0, r0, z0, gamma0, jnp.asarray(0)))
+        carry = (y0, r0, z0, gamma0, *norms(y0, r0), jnp.asarray(0))
+        y, _, _, _, _, _, k = lax.while_loop(cond, body, carry)
         y = jnp.where(bnorm > 0, y, jnp.zeros_like(y))
         res = b - operator.mv(y)
         rel = jnp.sqrt(_dot(res, res)) / jnp.where(bnorm > 0, bnorm, 1.0)
         result = lx.RESULTS.where(
-            (k >= self.max_steps) & (jnp.sqrt(_dot(res, res)) > threshold(y)),
+            (k >= self.max_steps) & (jnp.sqrt(_dot(res, res)) > threshold(_dot(y, y))),
             lx.RESULTS.max_steps_reached,
             lx.RESULTS.successful,
         )

@@ -89,33 +89,14 @@ def face_weights(grid: Grid, bcs: Boundaries, fractions):
 
 
 def poisson(grid: Grid, bcs: Boundaries, weights, dirichlet=None):
-    """The operator ``q -> -div(w grad q)`` and its diagonal, with identity rows where the diagonal
-    vanishes (cells inside solids) or where ``dirichlet`` holds q at 0."""
-    diag = 0
-    for a, w in enumerate(weights):
-        h2 = grid.spacing[a] ** 2
-        if grid.periodic[a]:
-            diag = diag + (w + jnp.roll(w, -1, axis=a)) / h2
-        else:
-            n = w.shape[a]
-            idx_lo = (slice(None),) * a + (slice(0, n - 1),)
-            idx_hi = (slice(None),) * a + (slice(1, n),)
-            diag = diag + (w[idx_lo] + w[idx_hi]) / h2
-    fixed = diag <= 0
-    if dirichlet is not None:
-        # Faces into a Dirichlet cell keep their weight: the neighbour sees q = 0 beyond them.
-        fixed = fixed | dirichlet
-    keep = jnp.where(fixed, 0.0, 1.0).astype(diag.dtype)
-    diag = jnp.where(fixed, 1.0, diag)
+    """The operator ``q -> -div(w grad q)``, its diagonal and the mask of free cells, with identity
+    rows where the diagonal vanishes (cells inside solids) or where ``dirichlet`` holds q at 0.
 
-    def apply(q):
-        qp = pad_pressure(q * keep, grid, bcs)
-        flux = tuple(
-            w * cell_gradient(qp, a, grid.spacing[a], grid.periodic[a]) for a, w in enumerate(weights)
-        )
-        return -divergence(flux, grid.spacing, grid.periodic) * keep + (1.0 - keep) * q
-
-    return apply, diag, keep
+    In stencil form (``multigrid.stencil_operator``): the faces of walls and inflows carry no flux
+    (their weight is zeroed here), beyond an open side the pressure is 0.
+    """
+    weights = tuple(w * boundary_face_mask(grid, bcs, a, w.dtype) for a, w in enumerate(weights))
+    return multigrid.stencil_operator(grid, weights, dirichlet)
 
 
 def project(

@@ -1,0 +1,127 @@
+#!/usr/bin/env python
+"""Where a smoke step's time goes: the pressure problem of a spun-up smoke step, timed in parts.
+
+Runs the set-up of ``benchmarks/fluid.py`` (buoyant smoke past an obstacle in a closed box, float32)
+for ``--warmup`` steps, captures the projection's inputs of the next step, and times (jitted, each
+the median of ``--repeats`` calls of ``--inner`` repetitions inside one ``fori_loop``): the Poisson
+operator, one V-cycle, the whole projection (with its PCG iteration count) and the whole step.
+Prints one JSON object per grid on stdout.
+
+    python benchmarks/pressure_profile.py --cases 128,256,64x3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+class _Captured(Exception):
+    pass
+
+
+def capture_problem(n, ndim, warmup, advection="semi_lagrangian"):
+    """Spin up the benchmark's smoke and return (cfg, params, state, project_args)."""
+    import fluid as bench
+    import jax
+
+    import jaxerode as je
+    from jaxerode import world
+
+    spec = {"n": n, "ndim": ndim, "advection": advection}
+    cfg, params, state = bench.jaxerode_setup(spec)
+    if warmup:
+        state = jax.block_until_ready(jax.jit(lambda s, p: je.rollout(s, p, cfg, warmup))(state, params))
+    saved = {}
+    original = world.project
+
+    def grab(*args, **kwargs):
+        saved["args"] = args
+        raise _Captured
+
+    world.project = grab
+    try:
+        world.step(state, params, cfg)
+    except _Captured:
+        pass
+    finally:
+        world.project = original
+    return cfg, params, state, saved["args"]
+
+
+def timeit(fn, *args, repeats=7):
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def repeated(f, inner):
+    """``x -> f`` applied ``inner`` times in a fori_loop (a scaled sum keeps the values bounded)."""
+    import jax
+    from jax import lax
+
+    def run(x):
+        return lax.fori_loop(0, inner, lambda i, y: f(y) * 1e-3 + x, x)
+
+    return jax.jit(run)
+
+
+def profile(n, ndim, args):
+    import jax
+    import jax.numpy as jnp
+
+    import jaxerode as je
+    from jaxerode.boundary import is_closed
+    from jaxerode.fluid import multigrid, pressure
+
+    cfg, params, state, pargs = capture_problem(n, ndim, args.warmup)
+    u, g, bcs, fractions, u_solid, q0, pcfg = pargs
+    weights = pressure.face_weights(g, bcs, fractions)
+    apply, _, fluid = pressure.poisson(g, bcs, weights)
+    precond = multigrid.vcycle_preconditioner(g, bcs, weights, fluid, pcfg.smoothing)
+    key = jax.random.PRNGKey(0)
+    r = jax.random.normal(key, g.shape, jnp.float32) * fluid
+    inner = args.inner
+    out = {"grid": f"{n}^{ndim}", "closed": is_closed(bcs), "levels": len(multigrid.levels(g))}
+    out["operator_ms"] = timeit(repeated(apply, inner), r, repeats=args.repeats) / inner
+    out["vcycle_ms"] = timeit(repeated(precond, inner), r, repeats=args.repeats) / inner
+    proj = jax.jit(lambda u, q0: pressure.project(u, g, bcs, fractions, u_solid, q0, pcfg))
+    out["project_ms"] = timeit(proj, u, q0, repeats=args.repeats)
+    _, _, stats = proj(u, q0)
+    out["pcg_iterations"] = int(stats["num_steps"])
+    out["pcg_residual"] = float(stats["residual"])
+    k = 4
+    run = jax.jit(lambda s, p: je.rollout(s, p, cfg, k))
+    out["step_ms"] = timeit(run, state, params, repeats=args.repeats) / k
+    out["per_iteration_ms"] = out["project_ms"] / max(out["pcg_iterations"], 1)
+    out = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
+    out["load_avg_1min"] = os.getloadavg()[0]
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cases", default="128,64x3", help="comma-separated N or Nx3 (default 128,64x3)")
+    p.add_argument("--warmup", type=int, default=40)
+    p.add_argument("--inner", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=7)
+    args = p.parse_args(argv)
+    for case in args.cases.split(","):
+        n, _, d = case.partition("x")
+        print(json.dumps(profile(int(n), int(d or 2), args)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
