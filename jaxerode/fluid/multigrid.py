@@ -3,15 +3,23 @@
 Cell-centred multigrid on the weighted Poisson operator ``-div(w grad q)``: each coarser level halves
 every axis and doubles the spacing; a coarse face's weight is the mean of the fine faces it covers
 (so obstacles and open sides survive coarsening), and each level's operator is the rediscretised
-stencil (``stencil_operator``). Restriction is ``2^-d`` times the transpose of prolongation, so the
-V-cycle is symmetric; with the smoother's sweeps in a palindromic order it is a symmetric positive
-definite operator, as PCG requires.
-Sweeps run inside ``lax.fori_loop``: unrolled chains of stencils compile to slower code on CPU.
+stencil (``stencil_operator``). Restriction is the mean of the 2^d children and prolongation copies
+a coarse value to its children (restriction is 2^-d times the transpose of prolongation).
+
+The smoother is damped Jacobi in 2D and red-black Gauss-Seidel in 3D (``smoother``), ``smoothing``
+sweeps before and after each coarse correction; Gauss-Seidel goes red-black before and black-red
+after, so the sequence of updates is a palindrome and the V-cycle a symmetric positive definite
+operator, as PCG requires.
+
+Compiled-code shape matters as much as the arithmetic on CPU: XLA fuses an elementwise producer
+into each consumer, so chained stencils without a materialised array between them recompute every
+point 2d + 1 times per stencil, compounding. The sweeps therefore run as ``lax.fori_loop`` carries
+(XLA inlines loops of one trip, so the structure keeps chains short), and each operator reads its
+neighbours from one padded copy of its argument.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -102,7 +110,7 @@ def stencil_operator(grid: Grid, weights, dirichlet=None):
     return apply, diag, keep
 
 
-def restrict_constant(r: jnp.ndarray) -> jnp.ndarray:
+def restrict(r: jnp.ndarray) -> jnp.ndarray:
     """Mean of each block of 2^d cells."""
     shape = []
     for n in r.shape:
@@ -110,35 +118,11 @@ def restrict_constant(r: jnp.ndarray) -> jnp.ndarray:
     return r.reshape(shape).mean(axis=tuple(range(1, 2 * r.ndim, 2)))
 
 
-def prolong_constant(e: jnp.ndarray) -> jnp.ndarray:
+def prolong(e: jnp.ndarray) -> jnp.ndarray:
     """Copy each coarse value to its 2^d children."""
     expanded = e.reshape(sum(((n, 1) for n in e.shape), ()))
     shape = sum(((n, 2) for n in e.shape), ())
     return jnp.broadcast_to(expanded, shape).reshape(tuple(2 * n for n in e.shape))
-
-
-def prolong_linear(e: jnp.ndarray, grid: Grid, weights) -> jnp.ndarray:
-    """Linear interpolation of a coarse cell field onto its children, axis by axis, each child at
-    ``e + (w / 4) (e_nb - e)`` with ``e_nb`` the parent's neighbour on the child's side and ``w``
-    the coarse face weight between them: (bi/tri)linear in open fluid, a copy of the parent across
-    walls and solids (zero normal gradient), towards zero beyond an open side."""
-    for a in range(e.ndim):
-        n = e.shape[a]
-        w = weights[a]
-        if grid.periodic[a]:
-            wl, wh = w, jnp.roll(w, -1, axis=a)
-            below, above = jnp.roll(e, 1, axis=a), jnp.roll(e, -1, axis=a)
-        else:
-            wl, wh = take(w, a, 0, n), take(w, a, 1, n + 1)
-            below, above = _neighbour(e, a, -1, False), _neighbour(e, a, 1, False)
-        for b in range(a):  # axes already refined: the coarse weight covers both children
-            wl, wh = jnp.repeat(wl, 2, axis=b), jnp.repeat(wh, 2, axis=b)
-        first = e + 0.25 * wl * (below - e)
-        second = e + 0.25 * wh * (above - e)
-        shape = list(e.shape)
-        shape[a] = 2 * n
-        e = jnp.stack([first, second], axis=a + 1).reshape(shape)
-    return e
 
 
 def levels(grid: Grid, min_cells: int = 4):
@@ -165,12 +149,21 @@ def vcycle_preconditioner(
     fluid,
     smoothing: int = 2,
     *,
-    smoother: str = "jacobi",
-    prolongation: str = "constant",
+    smoother: str | None = None,
     coarse_sweeps: int | None = None,
     min_cells: int = 4,
 ):
-    """Return ``r -> z``, one V-cycle from a zero guess on ``-div(w grad q) z = r``."""
+    """Return ``r -> z``, one V-cycle from a zero guess on ``-div(w grad q) z = r``.
+
+    ``smoother``: ``"jacobi"`` (damped) or ``"rbgs"`` (red-black Gauss-Seidel); by default Jacobi in
+    2D and Gauss-Seidel in 3D, the faster of the two per smoke step in ``benchmarks/fluid.py``.
+    ``coarse_sweeps``: sweeps on the coarsest grid (default 4 n Jacobi sweeps, at most 200, or n
+    Gauss-Seidel sweeps on its n cells a side). The coarsest grid has at least ``min_cells`` cells a side.
+    """
+    if smoother is None:
+        smoother = "jacobi" if grid.ndim == 2 else "rbgs"
+    if smoother not in ("jacobi", "rbgs"):
+        raise ValueError(f"smoother must be 'jacobi' or 'rbgs', got {smoother!r}")
     grids = levels(grid, min_cells)
     data = []
     w = weights
@@ -189,24 +182,6 @@ def vcycle_preconditioner(
     k = len(masks)  # updates per sweep
     if coarse_sweeps is None:
         coarse_sweeps = min(4 * max(grids[-1].shape), 200) if k == 1 else max(grids[-1].shape)
-
-    if prolongation == "constant":
-
-        def prolong(level, e):
-            return prolong_constant(e)
-
-        def restrict(level, r):
-            return restrict_constant(r)
-
-    else:
-
-        def prolong(level, e):
-            return prolong_linear(e, grids[level], data[level][2])
-
-        def restrict(level, r):
-            coarse = jax.ShapeDtypeStruct(grids[level].shape, r.dtype)
-            (out,) = jax.linear_transpose(lambda e: prolong(level, e), coarse)(r)
-            return out * (0.5**grid.ndim)
 
     def updates(level, r, x, count):
         """``count`` updates ``x += m (r - A x)``, the masks taken in turn from the second
@@ -230,11 +205,12 @@ def vcycle_preconditioner(
             # Jacobi: coarse_sweeps updates; Gauss-Seidel: red (black red) x coarse_sweeps
             return updates(level, r, x, k * coarse_sweeps - (k == 1))
         x = updates(level, r, x, k * smoothing - 1)
-        x = x + prolong(level + 1, cycle(level + 1, restrict(level + 1, r - apply(x))))
+        x = x + prolong(cycle(level + 1, restrict(r - apply(x))))
         # The reverse order of the pre-smoothing (black first): the V-cycle is symmetric.
         return updates(level, r, x, k * smoothing)
 
     def precondition(r):
-        return cycle(0, r) * fluid + (1.0 - fluid) * r
+        # Identity on solid cells; masking both sides keeps the operator symmetric.
+        return cycle(0, r * fluid) * fluid + (1.0 - fluid) * r
 
     return precondition
