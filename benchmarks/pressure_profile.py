@@ -8,6 +8,10 @@ operator, one V-cycle, the whole projection (with its PCG iteration count) and t
 Prints one JSON object per grid on stdout.
 
     python benchmarks/pressure_profile.py --cases 128,256,64x3
+    python benchmarks/pressure_profile.py --cases 64x3 --variants "smoother='jacobi';smoother='rbgs'"
+
+(Run it from the repository root with the checkout on ``PYTHONPATH`` when jaxerode is installed
+from another checkout.)
 """
 
 from __future__ import annotations
@@ -106,8 +110,51 @@ def profile(n, ndim, args):
     run = jax.jit(lambda s, p: je.rollout(s, p, cfg, k))
     out["step_ms"] = timeit(run, state, params, repeats=args.repeats) / k
     out["per_iteration_ms"] = out["project_ms"] / max(out["pcg_iterations"], 1)
+    if args.variants:
+        out["variants"] = compare_variants(pargs, args)
     out = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
     out["load_avg_1min"] = os.getloadavg()[0]
+    return out
+
+
+def compare_variants(pargs, args):
+    """PCG iterations and projection time per V-cycle variant, timed interleaved (``--rounds``
+    rounds, medians). A variant is keyword arguments of ``vcycle_preconditioner``, e.g.
+    ``smoother='rbgs',smoothing=2``; ``""`` is the default."""
+    import ast
+
+    import jax
+
+    from jaxerode.fluid import multigrid, pressure
+
+    u, g, bcs, fractions, u_solid, q0, pcfg = pargs
+    original = multigrid.vcycle_preconditioner
+    fns = {}
+    for spec in args.variants.split(";"):
+        call = ast.parse(f"f({spec})", mode="eval").body
+        kw = {k.arg: ast.literal_eval(k.value) for k in call.keywords}
+        smoothing = kw.pop("smoothing", pcfg.smoothing)
+
+        def project(u, q0, kw=kw, smoothing=smoothing):
+            def variant(grid, bcs_, weights, fluid, _smoothing):
+                return original(grid, bcs_, weights, fluid, smoothing, **kw)
+
+            multigrid.vcycle_preconditioner = variant
+            try:
+                return pressure.project(u, g, bcs, fractions, u_solid, q0, pcfg)
+            finally:
+                multigrid.vcycle_preconditioner = original
+
+        fns[spec or "default"] = jax.jit(project)
+    out = {k: {"pcg_iterations": int(f(u, q0)[2]["num_steps"])} for k, f in fns.items()}
+    times = {k: [] for k in fns}
+    for _ in range(args.rounds):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(u, q0))
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    for k, v in times.items():
+        out[k]["project_ms"] = round(statistics.median(v), 3)
     return out
 
 
@@ -117,6 +164,10 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=40)
     p.add_argument("--inner", type=int, default=20)
     p.add_argument("--repeats", type=int, default=7)
+    p.add_argument(
+        "--variants", help="';'-separated V-cycle keyword sets to compare, e.g. \"smoother='jacobi';\""
+    )
+    p.add_argument("--rounds", type=int, default=9, help="interleaved rounds of --variants (default 9)")
     args = p.parse_args(argv)
     for case in args.cases.split(","):
         n, _, d = case.partition("x")
