@@ -112,7 +112,7 @@ def profile(n, ndim, args):
     out["per_iteration_ms"] = out["project_ms"] / max(out["pcg_iterations"], 1)
     if args.variants:
         out["variants"] = compare_variants(pargs, args)
-    out = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
+    out = {k: (round(v, 4) if k.endswith("_ms") else v) for k, v in out.items()}
     out["load_avg_1min"] = os.getloadavg()[0]
     return out
 
