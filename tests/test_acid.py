@@ -26,8 +26,8 @@ B_ACT = 2000.0
 
 
 @functools.cache
-def _bath(fixed_temperature=True, steps=50):
-    g = je.Grid(SHAPE, H, periodic=(True, False))
+def _bath(fixed_temperature=True, steps=50, shape=SHAPE):
+    g = je.Grid(shape, H, periodic=(True, False))
     sides = ((je.Side("periodic"), je.Side("periodic")), (je.Side(), je.Side()))
     reaction = A.Reaction(
         acid="acid",
@@ -138,7 +138,7 @@ def test_heat_of_reaction_warms_the_acid():
 def test_gradients_wrt_arrhenius_constants():
     """d(loss)/d(A, B) through 10 coupled steps with heat release and thermal feedback: reverse and
     forward mode against float64 central differences (relative 1e-4)."""
-    cfg, state, _ = _bath(fixed_temperature=False, steps=10)
+    cfg, state, _ = _bath(fixed_temperature=False, steps=10, shape=(16, 32))  # a shallow bath: fast
     weight = jnp.asarray(np.linspace(1.0, 2.0, NB[1]))
 
     def loss(theta):

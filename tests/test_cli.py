@@ -89,6 +89,8 @@ STATE_LEAVES = {
     "step",
     "pressure_iterations",
     "pressure_residual",
+    "diffusion_iterations",
+    "diffusion_residual",
     "cfl",
     "nan_step",
 }
