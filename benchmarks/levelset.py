@@ -61,6 +61,14 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def load_avg() -> float | None:
+    """The machine's 1-minute load average (other work on the machine slows every case)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
 def machine() -> dict:
     cpu = platform.processor()
     try:
@@ -121,6 +129,7 @@ def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
     from jaxerode import bodies, levelset, meshes
     from jaxerode.grid import Grid
 
+    load = load_avg()
     phi_np = solid(shape)
     phi = jnp.asarray(phi_np)
     h = jnp.ones(3, jnp.float32)
@@ -184,6 +193,7 @@ def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
         "ms_per_step_min": round(lo, 3),
         "ms_per_step_max": round(hi, 3),
         "repeats": repeats,
+        "load_avg_1min_before": load,
         **out,
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "wall_s": round(time.perf_counter() - t_start, 1),

@@ -45,6 +45,14 @@ def log(*args):
     print(*args, file=sys.stderr, flush=True)
 
 
+def load_avg() -> float | None:
+    """The machine's 1-minute load average (other work on the machine slows every case)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
 def machine() -> dict:
     cpu = platform.processor()
     try:
@@ -169,6 +177,7 @@ def child(case: str, steps: int, chunk: int) -> dict:
 
     import jaxerode as je
 
+    load = load_avg()
     runs = {}
     for frozen in (False, True):
         cfg, state, params = build(case, frozen)
@@ -194,6 +203,7 @@ def child(case: str, steps: int, chunk: int) -> dict:
         "fluid_ms_per_step": round(fluid, 3),
         "solid_share": round(1.0 - fluid / coupled, 3),
         "first_call_s": round(runs[False][2], 2),
+        "load_avg_1min_before": load,
         "timed_steps": steps,
         "chunk_steps": chunk,
         "finite": bool(jnp.all(state.nan_step < 0)),

@@ -333,19 +333,34 @@ def _properties_one(phi, density, spacing, origin, frame, method, width):
         inside = inside_fraction(phi, spacing, width)
     else:
         raise ValueError(f"mass-properties method must be 'count' or 'smooth', got {method!r}")
-    idx = jnp.stack(jnp.meshgrid(*[jnp.arange(n, dtype=phi.dtype) for n in phi.shape], indexing="ij"), -1)
-    x = origin + (idx + 0.5) * spacing  # local
     s = frame.scale
     cell = jnp.prod(spacing) * s**d  # world volume of a cell
     volume = jnp.sum(inside) * cell
     m = density * inside * cell
     mass = jnp.sum(m)
     safe = jnp.where(mass > 0, mass, 1.0)
-    com_local = jnp.einsum("...,...i->i", m, x) / safe
-    r = (x - com_local) * s  # world lengths, local axes
-    # a cell is a small box, not a point: add its own moment (h^2 / 12 per axis)
-    own = (spacing * s) ** 2 / 12.0
-    second = jnp.einsum("...,...i,...j->ij", m, r, r) + mass * jnp.diag(own)
+    # Moments from marginal sums (no (cells, d, d) temporaries): local cell-centre coordinates per
+    # axis, first moments from 1D marginals, mixed second moments from 2D marginals.
+    axes = [origin[a] + (jnp.arange(n, dtype=phi.dtype) + 0.5) * spacing[a] for a, n in enumerate(phi.shape)]
+
+    def marginal(*keep):
+        return jnp.sum(m, axis=tuple(b for b in range(d) if b not in keep))
+
+    com_local = jnp.stack([jnp.sum(marginal(a) * axes[a]) for a in range(d)]) / safe
+    rows = []
+    for a in range(d):
+        row = []
+        for b in range(d):
+            if a == b:
+                raw = jnp.sum(marginal(a) * axes[a] ** 2)
+            else:
+                lo, hi = min(a, b), max(a, b)
+                raw = jnp.einsum("ij,i,j->", marginal(lo, hi), axes[lo], axes[hi])
+            row.append(raw - mass * com_local[a] * com_local[b])
+        rows.append(jnp.stack(row))
+    # about the centre of mass, in world lengths and local axes; a cell is a small box, not a
+    # point, so it adds its own moment (h^2 / 12 per axis)
+    second = jnp.stack(rows) * s**2 + mass * jnp.diag((spacing * s) ** 2 / 12.0)
     if d == 2:
         inertia = jnp.trace(second).reshape(1, 1)  # about the axis normal to the plane
     else:
