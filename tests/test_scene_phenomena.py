@@ -11,6 +11,7 @@ import copy
 import dataclasses
 import json
 import math
+import pathlib
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -467,3 +468,24 @@ def test_erosion_drives_the_level_set_bound_and_names_the_body(flume_run, tmp_pa
     msg = str(e.value)
     assert e.value.field == "bodies" and msg.startswith("body 'block' ")
     assert "bodies[0].erosion" in msg and "lower bodies[0].erosion.k" in msg, msg
+
+
+EXAMPLES = pathlib.Path(__file__).parent.parent / "examples"
+
+
+@pytest.mark.parametrize(
+    "path, ndim, eroding, ground",
+    [
+        ("flume/scene.toml", 2, ["block"], ["bed"]),
+        ("flume/scene3d.toml", 3, ["block"], ["bed"]),
+        ("settling_tank/scene.toml", 2, [], ["bed"]),
+    ],
+)
+def test_example_scenes_load(path, ndim, eroding, ground):
+    s = sc.load_scene(EXAMPLES / path)
+    assert s.config.grid.ndim == ndim and s.config.sediment is not None
+    assert [b.name for b in s.bodies if b.erodes] == eroding
+    assert [b.name for b in s.bodies if b.slot in s.config.sediment.ground] == ground
+    if eroding:  # the protected base is at 1e30, the rest of the map finite
+        tau = np.asarray(s.params.erosion.tau_c[0])
+        assert (tau == sc.PROTECTED_TAU_C).any() and 1.0 < tau[tau < 1e20].min() < tau[tau < 1e20].max() < 10
