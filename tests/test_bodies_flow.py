@@ -93,3 +93,31 @@ def test_config_and_state_check_the_bodies():
         B.BodySettings(capacity=1, shape=(8, 8), scheme="weno3")
     with pytest.raises(ValueError, match="body_speed needs Config.bodies"):
         je.make_params(je.Config(g), body_speed=[0.1])
+
+
+def test_adding_a_body_does_not_recompile_until_capacity_grows():
+    """The jitted step is traced once for a stack; adding a body into a free slot reuses it. Past
+    the capacity, add_body doubles it (new array shapes, so a new Config capacity and a new trace)."""
+    n = 16
+    g = je.Grid((n, n), 1.0 / n)
+    settings = B.BodySettings(capacity=2, shape=(NB, NB), move_surfaces=True)
+    cfg = je.Config(g, bodies=settings, advection="semi_lagrangian")
+    traces = []
+
+    def counted(state, params):
+        traces.append(1)
+        return je.step(state, params, cfg)
+
+    step = jax.jit(counted)
+    bodies, _ = _disc_body(capacity=2)
+    params = je.make_params(cfg, body_speed=[-0.1, -0.1])
+    state = step(je.make_state(cfg, dt=0.01, bodies=bodies), params)
+    c = (np.arange(NB) + 0.5) * HB - 0.2
+    x = np.stack(np.meshgrid(c, c, indexing="ij"), -1)
+    bodies2, slot = B.add_body(state.bodies, np.linalg.norm(x, axis=-1) - 0.05, HB, [-0.2, -0.2])
+    assert slot == 1 and bodies2.capacity == 2
+    state = step(je.State(**{**vars(state), "bodies": bodies2}), params)
+    assert len(traces) == 1
+    bodies3, slot = B.add_body(state.bodies, np.linalg.norm(x, axis=-1) - 0.05, HB, [-0.2, -0.2])
+    assert slot == 2 and bodies3.capacity == 4
+    assert bool(state.bodies.active[1])
