@@ -44,6 +44,8 @@ from .fluid.advect import SCHEMES
 from .fluid.pressure import PressureConfig
 from .frame import Frame, rotation_matrix
 from .grid import Grid
+from .phenomena import acid as acid_law
+from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .shapes import SHAPES, Obstacle
@@ -742,6 +744,56 @@ SEDIMENT = {
 }
 
 
+# Strong acid (paper 5.3) and its bubbles (paper 7).
+
+
+def _reaction_temperature(v, path, ctx):
+    """The temperature field's name, or false for the fixed ``acid.temperature``."""
+    if v is False:
+        return None
+    if isinstance(v, str):
+        return v
+    ctx.fail(path, v, f"must be a field name or false (a fixed acid.temperature), got {_typename(v)}")
+
+
+def _products(v, path, ctx):
+    """``{ field = moles per mole of metal, ... }``, at least one entry."""
+    t = mapping(POSITIVE)(v, path, ctx)
+    if not t:
+        ctx.fail(path, v, "must name at least one product field (e.g. { gas = 1 })")
+    return t
+
+
+REACTION = {
+    "acid": Key(string(), "acid"),
+    "acid_per_metal": Key(POSITIVE, 2.0),
+    "products": Key(_products, {"gas": 1.0}),
+    "temperature": Key(_reaction_temperature),
+}
+ACID = {
+    "reaction": Key(table(REACTION)),
+    "distance": Key(POSITIVE, 1.0),
+    "band": Key(POSITIVE, 3.0),
+    "heat": Key(ANY_NUMBER, 0.0),
+    "heat_capacity": Key(POSITIVE, 1.0),
+    "temperature": Key(POSITIVE),
+}
+BODY_ACID = {
+    "A": Key(NONNEGATIVE, _REQUIRED),
+    "B": Key(NONNEGATIVE, 0.0),
+    "molar_mass": Key(POSITIVE, 1.0),
+}
+BUBBLES = {
+    "gas": Key(string(), "gas"),
+    "capacity": Key(integer(low=1), 4096),
+    "gas_per_bubble": Key(POSITIVE, 1e-4),
+    "births_per_step": Key(integer(low=1), 64),
+    "seed": Key(integer(low=0), 0),
+    "rise_speed": Key(NONNEGATIVE, 0.1),
+}
+DEFAULT_TEMPERATURE = 300.0
+
+
 def optional_table(spec: dict[str, Key]) -> Parser:
     """A table checked against ``spec``, or None when the section is absent."""
 
@@ -766,6 +818,7 @@ BODY = {
     "shape": Key(_shape, _REQUIRED),
     "density": Key(_density, ("constant", 1.0)),
     "erosion": Key(optional_table(BODY_EROSION)),
+    "acid": Key(optional_table(BODY_ACID)),
     "ground": Key(boolean(), False),
 }
 
@@ -784,6 +837,8 @@ TOP = {
     "bodies": Key(tables(BODY), []),
     "erosion": Key(optional_table(EROSION)),
     "sediment": Key(optional_table(SEDIMENT)),
+    "acid": Key(optional_table(ACID)),
+    "bubbles": Key(optional_table(BUBBLES)),
     "output": Key(table(OUTPUT), {}),
 }
 
@@ -808,6 +863,10 @@ SECTIONS = {
     "bodies.erosion.tau_c": TAU_C,
     "erosion": EROSION,
     "sediment": SEDIMENT,
+    "acid": ACID,
+    "acid.reaction": REACTION,
+    "bodies.acid": BODY_ACID,
+    "bubbles": BUBBLES,
     "output": OUTPUT,
 }
 
@@ -1022,6 +1081,9 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
     built = _build_bodies(top["solids"], top["bodies"], raw, grid, ctx)
     erosion = _erosion(top["erosion"], built, raw, ctx)
     sediment, sediment_params = _sediment(top["sediment"], built, ctx)
+    acid, acid_params, bubbles, bubble_params = _acid(
+        top["acid"], top["bubbles"], top["bodies"], built, raw, ctx
+    )
     output = _output(top["output"], grid, names, ctx, bodies=bool(built.info), solids=top["solids"])
 
     if time["max_cfl"] < time["cfl"]:
@@ -1048,6 +1110,8 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
             bodies=built.settings,
             erosion=erosion,
             sediment=sediment,
+            acid=acid,
+            bubbles=bubbles,
         )
     except ValueError as e:  # the checks above should catch everything first; never show a traceback
         raise SceneError(f"{source}: {e}") from None
@@ -1068,6 +1132,8 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         **({} if built.speed is None else {"body_speed": built.speed}),
         **({} if erosion is None else {"erosion": built.erosion}),
         **({} if sediment is None else {"sediment": sediment_params}),
+        **({} if acid is None else {"acid": acid_params}),
+        **bubble_params,
     )
     u0 = None
     if fluid["initial_velocity"] is not None:
@@ -1874,6 +1940,90 @@ def _sediment(t, built: _BuiltBodies, ctx):
     )
     params = {k: t[k] for k in ("radius", "particle_density", "fluid_density", "viscosity", "c_max", "n")}
     return config, params
+
+
+def _acid(t, bubbles_t, bodies_t, built: _BuiltBodies, raw, ctx):
+    """``[acid]``, ``[bubbles]`` and the bodies' ``acid`` tables -> (AcidConfig, make_params(acid=...)
+    arguments, BubbleConfig, make_params arguments for the bubbles); Nones without ``[acid]``."""
+    reacting = [(i, b["acid"]) for i, b in enumerate(bodies_t) if b["acid"] is not None]
+    if t is None:
+        if reacting:
+            i, _ = reacting[0]
+            ctx.fail(
+                f"bodies[{i}].acid",
+                raw["bodies"][i]["acid"],
+                "needs an [acid] section (the reaction the body's surface takes part in)",
+            )
+        if bubbles_t is not None:
+            ctx.fail("bubbles", raw["bubbles"], "needs an [acid] section (bubbles are born from its gas)")
+        return None, None, None, {}
+    if not built.info:
+        ctx.fail("acid", raw["acid"], "there are no [[bodies]] for the acid to dissolve")
+    if not reacting:
+        ctx.fail("acid", raw["acid"], "no body reacts: give one an acid table (bodies[i].acid = { A = ... })")
+    r = t["reaction"] if t["reaction"] is not None else read_table({}, REACTION, "acid.reaction", ctx)
+    have = ", ".join(ctx.fields) or "none"
+
+    def field(path, name):
+        if name not in ctx.fields:
+            ctx.fail(
+                path,
+                name,
+                f"names no field{_suggest(name, ctx.fields)}: the reaction's fields must be among the "
+                f"[[fields]] (fields: {have})",
+            )
+
+    field("acid.reaction.acid", r["acid"])
+    for name in r["products"]:
+        field(f"acid.reaction.products.{name}", name)
+        if name == r["acid"]:
+            ctx.fail(f"acid.reaction.products.{name}", r["products"][name], "the acid cannot be a product")
+    if r["temperature"] is not None:
+        field("acid.reaction.temperature", r["temperature"])
+        if r["temperature"] == r["acid"] or r["temperature"] in r["products"]:
+            ctx.fail(
+                "acid.reaction.temperature", r["temperature"], "must differ from the acid and the products"
+            )
+        if t["temperature"] is not None:
+            ctx.fail(
+                "acid.temperature",
+                t["temperature"],
+                f"only applies to a fixed temperature (acid.reaction.temperature = false); the "
+                f"temperature is the field {r['temperature']!r}",
+            )
+    reaction = acid_law.Reaction(
+        acid=r["acid"],
+        acid_per_metal=r["acid_per_metal"],
+        products=tuple(r["products"].items()),
+        temperature=r["temperature"],
+    )
+    config = acid_law.AcidConfig(reaction=reaction, distance=t["distance"], band=t["band"])
+    capacity = built.settings.capacity
+    per_body = {"A": np.zeros(capacity), "B": np.zeros(capacity), "molar_mass": np.ones(capacity)}
+    for i, law in reacting:
+        slot = built.info[i].slot
+        for k, values in per_body.items():
+            values[slot] = law[k]
+    temperature = DEFAULT_TEMPERATURE if t["temperature"] is None else t["temperature"]
+    params = {**per_body, "heat": t["heat"], "heat_capacity": t["heat_capacity"], "temperature": temperature}
+    if bubbles_t is None:
+        return config, params, None, {}
+    gas = bubbles_t["gas"]
+    if gas not in r["products"]:
+        ctx.fail(
+            "bubbles.gas",
+            gas,
+            f"is not a product of the reaction{_suggest(gas, r['products'])} "
+            f"(acid.reaction.products: {', '.join(r['products'])})",
+        )
+    bubbles = bubble_law.BubbleConfig(
+        gas=gas,
+        capacity=bubbles_t["capacity"],
+        gas_per_bubble=bubbles_t["gas_per_bubble"],
+        births_per_step=bubbles_t["births_per_step"],
+        seed=bubbles_t["seed"],
+    )
+    return config, params, bubbles, {"bubble_rise_speed": bubbles_t["rise_speed"]}
 
 
 def check_fixed_dt(

@@ -25,6 +25,7 @@ from . import bodies as solid
 from . import levelset, world
 from .frame import Frame
 from .grid import Grid
+from .phenomena import acid as acid_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .scene import Scene, SceneError, check_fixed_dt
@@ -107,9 +108,9 @@ def speed_bound(
 
 
 def _phenomena(config: world.Config) -> bool:
-    """Whether a phenomenon (erosion, deposition) sets surface speeds from the flow."""
+    """Whether a phenomenon (erosion, deposition, acid) sets surface speeds from the flow."""
     sed = config.sediment
-    return config.erosion is not None or (sed is not None and bool(sed.ground))
+    return config.erosion is not None or (sed is not None and bool(sed.ground)) or config.acid is not None
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -126,6 +127,9 @@ def _surface_motion(state, params, config):
         speed = speed + erosion_law.erosion_speed(
             bodies, state.u, config.grid, config.boundaries, params.erosion, config.erosion
         )
+    if config.acid is not None:
+        # the reaction's own split step, counted with the flow's: a bound on both
+        speed = speed + acid_law.surface_speed(bodies, state.scalars, config.grid, params.acid, config.acid)
     live = bodies.active.reshape((-1,) + pad)
     speed = jnp.where(live, speed, 0.0)
     scale = bodies.frame.scale.reshape((-1,) + pad)
@@ -354,6 +358,10 @@ def frame_arrays(host: world.State, scene: Scene, frame: int) -> dict[str, np.nd
             out[pre + "velocity"] = np.asarray(b.velocity[i])
             out[pre + "angular_velocity"] = np.asarray(b.angular_velocity[i])
             out[pre + "active"] = np.asarray(b.active[i])
+    if host.bubbles is not None:
+        alive = np.asarray(host.bubbles.alive)
+        out["bubbles/x"] = np.asarray(host.bubbles.x)[alive]
+        out["bubbles/age"] = np.asarray(host.bubbles.age)[alive]
     return out
 
 
@@ -497,6 +505,26 @@ _COLORMAPS = {
 _SOLID_GREY = np.array([128.0, 128.0, 128.0])
 # The bodies' outlines on the previews (a colour none of the colour maps produces).
 CONTOUR_COLOR = (0, 255, 255)
+# Bubbles (paper 7) on the previews.
+BUBBLE_COLOR = (255, 255, 255)
+
+
+def draw_bubbles(img: np.ndarray, x: np.ndarray, bounds, size: int, color=BUBBLE_COLOR) -> np.ndarray:
+    """Dots of ``size`` x ``size`` pixels at the world points ``x`` (``(n, d)``, the first two axes
+    drawn, y up) on a copy of the preview ``img`` showing ``bounds``; points outside are skipped."""
+    out = np.array(img)
+    if len(x) == 0:
+        return out
+    (x0, y0), (x1, y1) = bounds
+    rows, cols = out.shape[:2]
+    c = np.floor((x[:, 0] - x0) / (x1 - x0) * cols - 0.5 * (size - 1)).astype(np.int64)
+    r = np.floor((y1 - x[:, 1]) / (y1 - y0) * rows - 0.5 * (size - 1)).astype(np.int64)
+    for dr in range(size):
+        for dc in range(size):
+            rr, cc = r + dr, c + dc
+            ok = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+            out[rr[ok], cc[ok]] = color
+    return out
 
 
 def colormap(values: np.ndarray, name: str, low: float, high: float) -> np.ndarray:
@@ -564,6 +592,9 @@ def preview_image(host: world.State, scene: Scene) -> np.ndarray:
         from .meshes import draw_contours
 
         img = draw_contours(img, curves, _domain_bounds(g), CONTOUR_COLOR)
+    if host.bubbles is not None:
+        alive = np.asarray(host.bubbles.alive)
+        img = draw_bubbles(img, np.asarray(host.bubbles.x)[alive], _domain_bounds(g), max(1, k // 2))
     return img
 
 
@@ -667,6 +698,9 @@ def _record(host: world.State, scene: Scene, frame: int, n: int, dt: float, peak
             "inflow_rate": into,
             "outflow_rate": out,
         }
+    if host.bubbles is not None:
+        b = host.bubbles
+        extra["bubbles"] = {"alive": int(np.sum(b.alive)), "born": int(b.born), "dropped": int(b.dropped)}
     return {
         "frame": frame,
         "t": float(host.t),
