@@ -26,7 +26,7 @@ from . import bodies as solid
 from . import boundary as bc
 from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_faces
-from .fluid.pressure import PressureConfig, fluid_fractions, project, subtract_gradient
+from .fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
 from .grid import Grid, cells_to_faces
 from .phenomena import acid as acid_law
 from .phenomena import bubbles as bubble_law
@@ -225,6 +225,7 @@ class State(eqx.Module):
         u: MAC velocity, one face array per axis (length/time).
         scalars: the fields of Config.scalars by name.
         pressure: pressure (force/area when Params.density is in mass/length^3).
+        pressure_mask: 1 at the cells that the last projection solved for (fluid), else 0.
         t: time (time). dt: the step (time). step: the steps taken.
         pressure_iterations, pressure_residual: PCG iterations and relative residual of the last step.
         diffusion_iterations, diffusion_residual: the largest iteration count and relative residual
@@ -240,6 +241,7 @@ class State(eqx.Module):
     u: tuple[Float[Array, ...], ...]
     scalars: dict[str, Float[Array, ...]]
     pressure: Float[Array, ...]
+    pressure_mask: Float[Array, ...]
     t: Float[Array, ""]
     dt: Float[Array, ""]
     step: Int[Array, ""]
@@ -366,6 +368,7 @@ def make_state(
         u=u,
         scalars=fields,
         pressure=jnp.zeros(g.shape, dtype),
+        pressure_mask=jnp.zeros(g.shape, dtype),
         t=jnp.asarray(t, dtype),
         dt=jnp.asarray(dt, dtype),
         step=jnp.asarray(0, jnp.int32),
@@ -443,9 +446,18 @@ def step(state: State, params: Params, config: Config) -> State:
     # other half at the arrival point: the pressure then acts at both ends of each characteristic
     # (the trapezoidal rule), which removes the O(dt) splitting error of advect-then-project.
     u = state.u
+    fluid_now = poisson(g, bcs, fractions)[2].astype(dtype)
     if config.pressure_predictor:
         q_half = 0.5 * state.pressure * dt / params.density
-        u = subtract_gradient(u, q_half, g, bcs, fractions, u_solid)
+        predicted = subtract_gradient(u, q_half, g, bcs, fractions, u_solid)
+        # Only across faces between cells that were fluid in the last projection and are now: a
+        # cell a receding surface has just uncovered has no pressure yet, and its 0 against a
+        # neighbour's pressure would be a spurious jolt.
+        valid = bc.pad_cells(state.pressure_mask * fluid_now, g, bc.closed_box(g.ndim))
+        u = tuple(
+            jnp.where(cells_to_faces(valid, a, g.periodic[a]) > 0.999, up, jnp.where(f > 0, ua, us))
+            for a, (up, ua, f, us) in enumerate(zip(predicted, u, fractions, u_solid))
+        )
     u = advect_faces(u, g, bcs, flux_u, dt, config.advection, config.interpolation)
 
     # Sources.
@@ -577,6 +589,7 @@ def step(state: State, params: Params, config: Config) -> State:
         u=u,
         scalars=scalars,
         pressure=pressure,
+        pressure_mask=fluid_now,
         t=t_new,
         dt=dt,
         step=k,

@@ -84,6 +84,7 @@ STATE_LEAVES = {
     "scalars.smoke",
     "scalars.temperature",
     "pressure",
+    "pressure_mask",
     "t",
     "dt",
     "step",

@@ -238,12 +238,14 @@ def deposition_velocity(
     on bodies that are not ground and away from the surface."""
     d = bodies.ndim
     pad = (1,) * d
-    points, _ = outside_points(bodies, config.distance * grid.min_spacing)
+    points, n = outside_points(bodies, config.distance * grid.min_spacing)
     s_out = sample_cells(S, grid, points)
     w = settling_speed(s_out, gravity, params, config.hindered)
     rho_g = jnp.maximum(bodies.density, 1e-30)
-    rise = w * s_out / rho_g  # speed against gravity
     up_world = -gravity / (jnp.sqrt(jnp.sum(gravity * gravity)) + 1e-30)
+    # sediment lands on surfaces that face up; an overhang's underside catches nothing
+    facing = jnp.maximum(jnp.einsum("b...i,i->b...", n, up_world), 0.0)
+    rise = w * s_out / rho_g * jnp.where(facing > 0, 1.0, 0.0)  # speed against gravity
     up_local = jnp.einsum("bji,j->bi", bodies.frame.rotation, up_world)  # rotation^T up
     is_ground = jnp.zeros(bodies.capacity, bool)
     for i in config.ground:
