@@ -594,7 +594,7 @@ def preview_image(host: world.State, scene: Scene) -> np.ndarray:
         img = draw_contours(img, curves, _domain_bounds(g), CONTOUR_COLOR)
     if host.bubbles is not None:
         alive = np.asarray(host.bubbles.alive)
-        img = draw_bubbles(img, np.asarray(host.bubbles.x)[alive], _domain_bounds(g), max(1, k // 2))
+        img = draw_bubbles(img, np.asarray(host.bubbles.x)[alive], _domain_bounds(g), max(1, k // 4))
     return img
 
 
