@@ -25,7 +25,7 @@ from jaxtyping import Array, Float, Int
 from . import bodies as solid
 from . import boundary as bc
 from .diffusion import diffuse_scalar, diffuse_velocity
-from .fluid.advect import SCHEMES, advect_cells, advect_faces
+from .fluid.advect import SCHEMES, advect_cells, advect_conservative, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
 from .grid import Grid, cells_to_faces
 from .phenomena import acid as acid_law
@@ -43,11 +43,15 @@ class ScalarField:
         name: field name (``temperature``, ``smoke``, ``acid``, ``sediment``, ...).
         diffuse: whether the kappa term is solved (kappa itself lives in Params).
         advect: whether the field moves with the fluid.
+        conservative: advect in flux form (first-order upwind), which keeps the field's total
+            exactly (what crosses the sides aside), instead of ``Config.advection``; the
+            suspended sediment uses it by default (``SedimentConfig.conservative``).
     """
 
     name: str
     diffuse: bool = True
     advect: bool = True
+    conservative: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -437,8 +441,14 @@ def step(state: State, params: Params, config: Config) -> State:
 
     # Advection.
     scalars = dict(state.scalars)
+    sed = config.sediment
     for field in config.scalars:
-        if field.advect:
+        if not field.advect:
+            continue
+        if field.conservative or (sed is not None and sed.conservative and field.name == sed.field):
+            # flux form: the suspended mass (or any field asked for) is conserved exactly
+            scalars[field.name] = advect_conservative(scalars[field.name], g, bcs, flux_u, dt, field.name)
+        else:
             scalars[field.name] = advect_cells(
                 scalars[field.name], g, bcs, flux_u, dt, config.advection, config.interpolation, field.name
             )
@@ -517,7 +527,6 @@ def step(state: State, params: Params, config: Config) -> State:
             solves.append(dstats)
 
     # Settling of the suspended mass (10): a conservative flux through the open faces.
-    sed = config.sediment
     if sed is not None:
         scalars[sed.field] = sediment_law.settle(
             scalars[sed.field], dt, params.gravity, g, bcs, fractions, params.sediment, sed.hindered

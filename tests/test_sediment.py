@@ -184,3 +184,44 @@ def test_sediment_config_checks():
             bodies=B.BodySettings(capacity=1, shape=(8, 8)),
             sediment=S.SedimentConfig(ground=(3,)),
         )
+
+
+def test_erosion_and_sedimentation_in_a_flow_conserve_mass():
+    """A stream erodes a disc (equations 7-9) and carries the sand, which settles onto the bed:
+    disc + bed + suspended mass stays within 1% of its start (the suspension is carried in flux
+    form, and exchange is exact)."""
+    from jaxerode.phenomena import erosion as E
+
+    nb = (40, 24)
+    hb = 1.25 / nb[0]
+    g = _grid()
+    sides = ((je.Side("periodic"), je.Side("periodic")), (je.Side(slip=True), je.Side(slip=True)))
+    cfg = je.Config(
+        g,
+        sides,
+        scalars=(je.ScalarField("sediment", diffuse=False),),
+        bodies=B.BodySettings(capacity=2, shape=nb, reinit_every=10),
+        erosion=E.ErosionConfig(),
+        sediment=S.SedimentConfig(ground=(0,)),
+        advection="semi_lagrangian",
+    )
+    c = [(np.arange(n) + 0.5) * hb for n in nb]
+    x = np.stack(np.meshgrid(*c, indexing="ij"), -1)
+    bodies, _ = B.add_body(B.empty(2, nb), x[..., 1] - 0.15, hb, [-0.125, 0.0], density=3.0)
+    disc = np.linalg.norm(x - [0.625, 0.45], axis=-1) - 0.1
+    bodies, _ = B.add_body(bodies, disc, hb, [-0.125, 0.0], density=2.5)
+    u = (jnp.full(g.face_shape(0), 0.5), jnp.zeros(g.face_shape(1)))
+    state = je.make_state(cfg, u=u, dt=0.01, bodies=bodies)
+    params = je.make_params(
+        cfg,
+        gravity=GRAVITY,
+        sediment=SED,
+        erosion=dict(k=[0.0, 0.02], tau_c=[1e30, 0.5], K=0.4),
+    )
+    out = jax.jit(lambda s: je.rollout(s, params, cfg, 150))(state)
+    g0, b0, s0 = _masses(state, cfg)
+    g1, b1, s1 = _masses(out, cfg)
+    assert b0 - b1 > 0.01 * b0  # the disc lost mass to the stream
+    assert s1 > 0 and g1 > g0  # some is in suspension, some on the bed
+    assert g1 + b1 + s1 == pytest.approx(g0 + b0 + s0, rel=0.01)
+    assert np.all(np.asarray(out.nan_step) == -1)

@@ -143,3 +143,37 @@ def advect_faces(u, grid: Grid, bcs: Boundaries, u_flux, dt, scheme="maccormack"
         pad = lambda v, a=a: pad_face(v, a, grid, bcs)
         out.append(_advect(grid, ua, pad, a, u_flux, bcs, dt, scheme, order))
     return tuple(out)
+
+
+def advect_conservative(S, grid: Grid, bcs: Boundaries, u_flux, dt, name=""):
+    """Advect a cell-centred scalar in flux form: ``S - dt div(u S_upwind)`` with first-order upwind
+    face values, so the field's total changes only by what crosses the domain's sides (mass
+    conserved to roundoff). More diffusive than the semi-Lagrangian and MacCormack schemes; stable
+    for CFL <= 1 / d. Inflow faces carry the inflow's value of the field."""
+    padded = pad_cells(S, grid, bcs, name)
+    out = S
+    for a in range(grid.ndim):
+        ua = u_flux[a]
+        inner = [slice(1, -1)] * grid.ndim
+        inner[a] = slice(None)
+        line = padded[tuple(inner)]  # padded along axis a only
+        n = S.shape[a]
+        if grid.periodic[a]:
+            left, right = take(line, a, 0, n), take(line, a, 1, n + 1)  # faces i: cells i-1 and i
+        else:
+            left, right = take(line, a, 0, n + 1), take(line, a, 1, n + 2)
+        value = jnp.where(ua > 0, left, right)
+        if not grid.periodic[a]:
+            for where, idx in ((0, 0), (1, n)):
+                side = bcs[a][where]
+                if side.kind == "inflow":
+                    face = [slice(None)] * grid.ndim
+                    face[a] = slice(idx, idx + 1)
+                    value = value.at[tuple(face)].set(jnp.asarray(side.value(name), S.dtype))
+        flux = ua * value
+        if grid.periodic[a]:
+            div = (jnp.roll(flux, -1, axis=a) - flux) / grid.spacing[a]
+        else:
+            div = (take(flux, a, 1, n + 1) - take(flux, a, 0, n)) / grid.spacing[a]
+        out = out - dt * div
+    return out

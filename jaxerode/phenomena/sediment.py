@@ -53,6 +53,8 @@ class SedimentConfig:
         exchange: bodies whose mass changes go to or come from the field (erosion suspends, deposition
             takes); default: every body.
         distance: where the field is sampled and mass is exchanged, in fluid cells outside the surface.
+        conservative: carry the field with the flow in flux form (first-order upwind, mass
+            conserved exactly) rather than with ``Config.advection`` (not conservative).
     """
 
     field: str = "sediment"
@@ -60,6 +62,7 @@ class SedimentConfig:
     ground: tuple[int, ...] = ()
     exchange: bool = True
     distance: float = 1.0
+    conservative: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "ground", tuple(int(i) for i in self.ground))
