@@ -407,6 +407,7 @@ FIELD = {
     "kappa": Key(NONNEGATIVE, 0.0),
     "diffuse": Key(boolean()),
     "advect": Key(boolean(), True),
+    "conservative": Key(boolean(), False),
     "initial": Key(_initial, 0.0),
     "sources": Key(tables(SOURCE_REGION), []),
 }
@@ -1076,7 +1077,9 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         diffuse = f["diffuse"] if f["diffuse"] is not None else f["kappa"] > 0
         if not diffuse and f["kappa"] > 0:
             ctx.fail(f"fields[{i}].kappa", f["kappa"], "is positive but diffuse = false")
-        scalars.append(ScalarField(f["name"], diffuse=diffuse, advect=f["advect"]))
+        scalars.append(
+            ScalarField(f["name"], diffuse=diffuse, advect=f["advect"], conservative=f["conservative"])
+        )
     obstacles = tuple(_obstacle(ob, f"obstacles[{i}]", ctx) for i, ob in enumerate(top["obstacles"]))
     built = _build_bodies(top["solids"], top["bodies"], raw, grid, ctx)
     erosion = _erosion(top["erosion"], built, raw, ctx)
