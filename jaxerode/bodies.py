@@ -304,6 +304,30 @@ def sample_fluid(values, fluid_origin, fluid_spacing, bodies: Bodies, offsets=No
     return _interp(values, coords)
 
 
+def surface_points(bodies: Bodies, distance=0.0):
+    """For every body cell: the nearest surface point pushed ``distance`` (world length) outside
+    along the normal, ``x - phi n + distance n``, and the unit outward normal ``n`` in world axes
+    (central differences of ``phi``). Both ``(capacity, *shape, d)``; where the laws of section 5
+    sample the fluid and exchange mass."""
+    d = bodies.ndim
+    pad = (1,) * d
+    g = jax.vmap(lambda p, h: jnp.stack([jnp.gradient(p, axis=a) / h[a] for a in range(d)], -1))(
+        bodies.phi, bodies.spacing
+    )
+    n_local = g / jnp.sqrt(jnp.sum(g * g, -1, keepdims=True) + 1e-30)
+    n = jnp.einsum("b...ij,b...j->b...i", bodies.frame.rotation.reshape((-1,) + pad + (d, d)), n_local)
+    phi_w = bodies.phi * bodies.frame.scale.reshape((-1,) + pad)
+    return bodies.world_points() + (distance - phi_w)[..., None] * n, n
+
+
+def per_body(value, capacity: int, name: str, dtype=None):
+    """A constant given as a number or one number per body slot, as a ``(capacity,)`` array."""
+    v = jnp.asarray(value, jnp.result_type(float) if dtype is None else dtype)
+    if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != capacity):
+        raise ValueError(f"{name} must be a number or {capacity} numbers, got shape {v.shape}")
+    return jnp.broadcast_to(v, (capacity,))
+
+
 # ---------------------------------------------------------------------------------------------
 # Mass properties, equations (3)-(5).
 

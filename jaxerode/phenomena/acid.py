@@ -38,7 +38,7 @@ from jaxtyping import Array, Float
 
 from .. import bodies as solid
 from ..grid import Grid
-from .sediment import outside_points, sample_cells, splat_cells
+from .sediment import sample_cells, splat_cells
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,10 +116,7 @@ def make_params(
     dtype = jnp.result_type(float) if dtype is None else dtype
 
     def per_body(v, name):
-        v = jnp.asarray(v, dtype)
-        if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != capacity):
-            raise ValueError(f"acid.{name} must be a number or {capacity} numbers, got shape {v.shape}")
-        return jnp.broadcast_to(v, (capacity,))
+        return solid.per_body(v, capacity, f"acid.{name}", dtype)
 
     def scalar(v, name):
         v = jnp.asarray(v, dtype)
@@ -149,7 +146,7 @@ def surface_speed(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams,
     """
     d = bodies.ndim
     pad = (1,) * d
-    points, _ = outside_points(bodies, config.distance * grid.min_spacing)
+    points, _ = solid.surface_points(bodies, config.distance * grid.min_spacing)
     acid = jnp.maximum(sample_cells(scalars[config.reaction.acid], grid, points), 0.0)
     if config.reaction.temperature is None:
         temp = params.temperature
@@ -177,7 +174,7 @@ def exchange(
     h_new = jax.vmap(solid.inside_fraction)(after.phi, after.spacing)
     mass = before.density * (h_old - h_new) * cell.reshape((-1,) + pad)
     moles = jnp.where(before.active.reshape((-1,) + pad), mass / params.molar_mass.reshape((-1,) + pad), 0.0)
-    points, _ = outside_points(after, config.distance * grid.min_spacing)
+    points, _ = solid.surface_points(after, config.distance * grid.min_spacing)
     dtype = scalars[config.reaction.acid].dtype
     per_volume = splat_cells(moles, grid, points, dtype) / grid.cell_volume
     out = dict(scalars)

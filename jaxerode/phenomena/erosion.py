@@ -89,10 +89,7 @@ def make_params(capacity: int, shape, k=0.0, tau_c=0.0, K=1.0, m=0.5, a=1.0, dty
     shape = tuple(shape)
 
     def per_body(v, name):
-        v = jnp.asarray(v, dtype)
-        if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != capacity):
-            raise ValueError(f"erosion.{name} must be a number or {capacity} numbers, got shape {v.shape}")
-        return jnp.broadcast_to(v, (capacity,))
+        return solid.per_body(v, capacity, f"erosion.{name}", dtype)
 
     tc = jnp.asarray(tau_c, dtype)
     if tc.ndim == 1:
@@ -104,12 +101,6 @@ def make_params(capacity: int, shape, k=0.0, tau_c=0.0, K=1.0, m=0.5, a=1.0, dty
             f"erosion.tau_c must be a number, {capacity} numbers or maps of shape {shape}, got {tc.shape}"
         ) from None
     return ErosionParams(per_body(k, "k"), tc, per_body(K, "K"), per_body(m, "m"), per_body(a, "a"))
-
-
-def _normals(phi, spacing):
-    """Unit outward normal of one level set by central differences (local axes)."""
-    g = jnp.stack([jnp.gradient(phi, axis=a) / spacing[a] for a in range(phi.ndim)], -1)
-    return g / jnp.sqrt(jnp.sum(g * g, -1, keepdims=True) + 1e-30)
 
 
 def _power(x, p):
@@ -127,11 +118,7 @@ def shear_stress(
     """
     d = bodies.ndim
     pad = (1,) * d
-    n_local = jax.vmap(_normals)(bodies.phi, bodies.spacing)
-    n = jnp.einsum("b...ij,b...j->b...i", bodies.frame.rotation.reshape((-1,) + pad + (d, d)), n_local)
-    x = bodies.world_points()
-    phi_w = bodies.phi * bodies.frame.scale.reshape((-1,) + pad)
-    surface = x - phi_w[..., None] * n
+    surface, n = solid.surface_points(bodies)
     ell = config.distance * grid.min_spacing
     v_fluid = velocity_sampler(grid, bcs, u)(surface + ell * n)
     x0 = bodies.frame.translation.reshape((-1,) + pad + (d,))

@@ -213,20 +213,6 @@ def splat_cells(amounts, grid: Grid, points, dtype):
     return out
 
 
-def outside_points(bodies: solid.Bodies, distance):
-    """World points ``distance`` (world length) outside the surface along the normal, for every body
-    cell: ``x - phi n + distance n`` (the surface point pushed out)."""
-    d = bodies.ndim
-    pad = (1,) * d
-    g = jax.vmap(lambda p, h: jnp.stack([jnp.gradient(p, axis=a) / h[a] for a in range(d)], -1))(
-        bodies.phi, bodies.spacing
-    )
-    n_local = g / jnp.sqrt(jnp.sum(g * g, -1, keepdims=True) + 1e-30)
-    n = jnp.einsum("b...ij,b...j->b...i", bodies.frame.rotation.reshape((-1,) + pad + (d, d)), n_local)
-    phi_w = bodies.phi * bodies.frame.scale.reshape((-1,) + pad)
-    return bodies.world_points() + (distance - phi_w)[..., None] * n, n
-
-
 def deposition_velocity(
     bodies: solid.Bodies,
     S,
@@ -241,7 +227,7 @@ def deposition_velocity(
     on bodies that are not ground and away from the surface."""
     d = bodies.ndim
     pad = (1,) * d
-    points, n = outside_points(bodies, config.distance * grid.min_spacing)
+    points, n = solid.surface_points(bodies, config.distance * grid.min_spacing)
     s_out = sample_cells(S, grid, points)
     w = settling_speed(s_out, gravity, params, config.hindered)
     rho_g = jnp.maximum(bodies.density, 1e-30)
@@ -276,6 +262,6 @@ def exchange_mass(
     h_new = jax.vmap(inside)(after.phi, after.spacing)
     lost = before.density * (h_old - h_new) * cell.reshape((-1,) + pad)
     lost = jnp.where(before.active.reshape((-1,) + pad), lost, 0.0)
-    points, _ = outside_points(after, config.distance * grid.min_spacing)
+    points, _ = solid.surface_points(after, config.distance * grid.min_spacing)
     gained = splat_cells(lost, grid, points, S.dtype)
     return S + gained / grid.cell_volume
