@@ -10,7 +10,8 @@ runs in its own subprocess (this script re-invoked with ``--case``).
 (the bodies stay as obstacles), and ``solid_share = 1 - fluid / coupled``: the share of the step
 spent on the solid level sets and the laws (the paper: 5 to 10% of its run time). float32.
 
-Cases (small sizes, each like one of the example scenes):
+Cases: the example scenes of ``examples/`` at their shipped sizes (``scene_*``; time step as
+the outer loop picks it for the first frame), and four self-contained set-ups:
 
 * ``erosion_2d``: a channel flow (inflow, open outflow) over a block resting on the floor; erosion
   with the tangential shear, sediment suspended and carried. Fluid 128x64, body 128x32.
@@ -38,6 +39,15 @@ import sys
 import time
 
 CASES = ("erosion_2d", "settling_2d", "acid_2d", "acid_3d")
+# the example scenes of issue 4 at their shipped (small) sizes
+SCENES = {
+    "scene_flume": "examples/flume/scene.toml",
+    "scene_flume3d": "examples/flume/scene3d.toml",
+    "scene_settling_tank": "examples/settling_tank/scene.toml",
+    "scene_pitting": "examples/pitting/scene.toml",
+    "scene_tablet": "examples/tablet/scene.toml",
+    "scene_pillars": "examples/pillars/scene.toml",
+}
 TAG = "@@phenomena-bench "
 
 
@@ -70,8 +80,37 @@ def machine() -> dict:
     }
 
 
+def build_scene(case: str, frozen: bool):
+    """(config, state, params) of an example scene; ``frozen`` drops its laws and surface motion
+    (the bodies stay as obstacles; Params keeps the laws' constants, which nothing then reads)."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    import jaxerode as je
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    scene = je.load_scene(os.path.join(root, SCENES[case]))
+    cfg, state, params = scene.config, scene.state, scene.params
+    if frozen:
+        bodies = dataclasses.replace(cfg.bodies, move_surfaces=False)
+        cfg = dataclasses.replace(cfg, bodies=bodies, erosion=None, sediment=None, acid=None, bubbles=None)
+        state = je.State(**{**vars(state), "bubbles": None})
+    if scene.dt is not None:
+        dt = scene.dt
+    else:
+        # the outer loop's choice for the first frame: the CFL bound at the scene's speeds
+        speed = je.simulate.speed_bound(scene.config, scene.state, scene.params)
+        dt = scene.frame_dt / je.simulate.substeps(scene, speed)
+    state = je.State(**{**vars(state), "dt": jnp.asarray(dt, state.pressure.dtype)})
+    return cfg, state, jax.tree.map(lambda a: a, params)
+
+
 def build(case: str, frozen: bool):
     """(config, state, params) of a case; ``frozen`` drops the laws and surface motion."""
+    if case in SCENES:
+        return build_scene(case, frozen)
     import jax.numpy as jnp
     import numpy as np
 
@@ -218,7 +257,7 @@ def child(case: str, steps: int, chunk: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer timed steps")
-    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--cases", default=",".join(CASES + tuple(SCENES)))
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--chunk", type=int, default=5)
     ap.add_argument("--case", help=argparse.SUPPRESS)
@@ -230,8 +269,8 @@ def main(argv=None) -> int:
         return 0
     failed = 0
     for case in [c.strip() for c in args.cases.split(",") if c.strip()]:
-        if case not in CASES:
-            ap.error(f"unknown case {case!r}; cases: {', '.join(CASES)}")
+        if case not in CASES and case not in SCENES:
+            ap.error(f"unknown case {case!r}; cases: {', '.join(CASES + tuple(SCENES))}")
         log(f"[phenomena bench] {case} ...")
         cmd = [sys.executable, __file__, "--case", case, "--steps", str(steps), "--chunk", str(args.chunk)]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
