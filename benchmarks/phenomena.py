@@ -23,7 +23,7 @@ the outer loop picks it for the first frame), and four self-contained set-ups:
 Usage::
 
     python benchmarks/phenomena.py            # every case
-    python benchmarks/phenomena.py --quick    # fewer steps (under three minutes)
+    python benchmarks/phenomena.py --quick    # the example scenes, fewer steps (about three minutes)
 """
 
 from __future__ import annotations
@@ -257,12 +257,14 @@ def child(case: str, steps: int, chunk: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer timed steps")
-    ap.add_argument("--cases", default=",".join(CASES + tuple(SCENES)))
+    ap.add_argument("--cases", default=None, help="comma-separated; default every case (--quick: the scenes)")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--chunk", type=int, default=5)
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    steps = args.steps or (20 if args.quick else 60)
+    steps = args.steps or (10 if args.quick else 60)
+    if args.cases is None:
+        args.cases = ",".join(tuple(SCENES) if args.quick else CASES + tuple(SCENES))
     if args.case:
         os.environ.setdefault("JAX_ENABLE_X64", "0")
         print(TAG + json.dumps(child(args.case, steps, args.chunk)), flush=True)
