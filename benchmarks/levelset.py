@@ -34,13 +34,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import resource
 import statistics
 import subprocess
 import sys
 import time
+
+from common import load_avg, log, machine, peak_rss_mb
 
 CASES = ("levelset_step", "reinit", "marching_cubes", "mass_properties")
 SHAPES = ((64, 64, 64), (128, 128, 128), (160, 80, 160))
@@ -51,40 +50,6 @@ TARGETS = {
     ("marching_cubes", (160, 80, 160)): 80.0,
 }
 TAG = "@@levelset-bench "
-
-
-def log(*args):
-    print(*args, file=sys.stderr, flush=True)
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def load_avg() -> float | None:
-    """The machine's 1-minute load average (other work on the machine slows every case)."""
-    try:
-        return round(os.getloadavg()[0], 2)
-    except OSError:
-        return None
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    import jax
-
-    return {
-        "cpu": cpu,
-        "cores_usable": len(os.sched_getaffinity(0)),
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "jax": jax.__version__,
-    }
 
 
 def copy_bandwidth_gbs() -> float:

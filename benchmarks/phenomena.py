@@ -31,12 +31,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
 import statistics
 import subprocess
 import sys
 import time
+
+from common import load_avg, log, machine, peak_rss_mb
 
 CASES = ("erosion_2d", "settling_2d", "acid_2d", "acid_3d")
 # the example scenes of issue 4 at their shipped (small) sizes
@@ -49,35 +49,6 @@ SCENES = {
     "scene_pillars": "examples/pillars/scene.toml",
 }
 TAG = "@@phenomena-bench "
-
-
-def log(*args):
-    print(*args, file=sys.stderr, flush=True)
-
-
-def load_avg() -> float | None:
-    """The machine's 1-minute load average (other work on the machine slows every case)."""
-    try:
-        return round(os.getloadavg()[0], 2)
-    except OSError:
-        return None
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    import jax
-
-    return {
-        "cpu": cpu,
-        "cores_usable": len(os.sched_getaffinity(0)),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-    }
 
 
 def build_scene(case: str, frozen: bool):
@@ -204,7 +175,7 @@ def build(case: str, frozen: bool):
         raise SystemExit(f"unknown case {case!r}; cases: {', '.join(CASES)}")
     f32 = lambda a: (
         a.astype(jnp.float32) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating) else a
-    )  # noqa: E731
+    )
     import jax
 
     return cfg, jax.tree.map(f32, state), jax.tree.map(f32, params)
@@ -248,7 +219,7 @@ def child(case: str, steps: int, chunk: int) -> dict:
         "finite": bool(jnp.all(state.nan_step < 0)),
         "levelset_cfl": float(state.levelset_cfl),
         "pressure_iterations": int(state.pressure_iterations),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
         "dtype": "float32",
         "machine": machine(),
     }

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 
 from ..boundary import Boundaries, pad_cells, pad_face
-from ..grid import Grid, faces_to_cells, sample, sample_displaced, take
+from ..grid import Grid, divergence, faces_to_cells, sample, sample_displaced, take
 
 SCHEMES = ("semi_lagrangian", "maccormack", "maccormack_unclamped")
 
@@ -151,7 +151,7 @@ def advect_conservative(S, grid: Grid, bcs: Boundaries, u_flux, dt, name=""):
     conserved to roundoff). More diffusive than the semi-Lagrangian and MacCormack schemes; stable
     for CFL <= 1 / d. Inflow faces carry the inflow's value of the field."""
     padded = pad_cells(S, grid, bcs, name)
-    out = S
+    fluxes = []
     for a in range(grid.ndim):
         ua = u_flux[a]
         inner = [slice(1, -1)] * grid.ndim
@@ -170,10 +170,5 @@ def advect_conservative(S, grid: Grid, bcs: Boundaries, u_flux, dt, name=""):
                     face = [slice(None)] * grid.ndim
                     face[a] = slice(idx, idx + 1)
                     value = value.at[tuple(face)].set(jnp.asarray(side.value(name), S.dtype))
-        flux = ua * value
-        if grid.periodic[a]:
-            div = (jnp.roll(flux, -1, axis=a) - flux) / grid.spacing[a]
-        else:
-            div = (take(flux, a, 1, n + 1) - take(flux, a, 0, n)) / grid.spacing[a]
-        out = out - dt * div
-    return out
+        fluxes.append(ua * value)
+    return S - dt * divergence(tuple(fluxes), grid.spacing, grid.periodic)

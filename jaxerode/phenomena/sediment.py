@@ -37,7 +37,7 @@ from jaxtyping import Array, Float
 
 from .. import bodies as solid
 from ..boundary import Boundaries
-from ..grid import Grid, take
+from ..grid import Grid, divergence, take
 
 HINDERED = ("paper", "richardson_zaki")
 
@@ -158,7 +158,7 @@ def settle(S, dt, gravity, grid: Grid, bcs: Boundaries, fractions, params: Sedim
 
     demand = flux(jnp.minimum(S, peak))
     supply = flux(jnp.maximum(S, peak))
-    out = S
+    fluxes = []
     for a in range(grid.ndim):
         ga = gravity[a] / gnorm
         f = fractions[a]
@@ -187,13 +187,8 @@ def settle(S, dt, gravity, grid: Grid, bcs: Boundaries, fractions, params: Sedim
                 else zero
             )
             face = jnp.concatenate([lo, face, hi], axis=a)
-        face = face * f
-        if grid.periodic[a]:
-            div = (jnp.roll(face, -1, axis=a) - face) / grid.spacing[a]
-        else:
-            div = (take(face, a, 1, n + 1) - take(face, a, 0, n)) / grid.spacing[a]
-        out = out - dt * div
-    return out
+        fluxes.append(face * f)
+    return S - dt * divergence(tuple(fluxes), grid.spacing, grid.periodic)
 
 
 def _fluid_coords(grid: Grid, points):
