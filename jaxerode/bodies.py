@@ -268,6 +268,17 @@ def sample(bodies: Bodies, points, field: str = "phi"):
     return jnp.where(mask, out, FAR if is_distance else 0.0)
 
 
+def sample_own(bodies: Bodies, points, field: str = "phi"):
+    """Each body's ``field`` at its own world ``points`` (``(capacity, ..., d)``, length):
+    ``(capacity, ...)``, as ``sample`` but body ``i`` only at ``points[i]``."""
+    is_distance = field == "phi"
+    out = jax.vmap(lambda f, h, o, fr, p: _sample_one(f, h, o, fr, p, is_distance))(
+        getattr(bodies, field), bodies.spacing, bodies.origin, bodies.frame, points
+    )
+    mask = bodies.active.reshape((-1,) + (1,) * (out.ndim - 1))
+    return jnp.where(mask, out, FAR if is_distance else 0.0)
+
+
 def union_distance(bodies: Bodies, points):
     """Signed distance of the union of the active bodies at world ``points`` (length) and the index
     of the nearest body at each point."""

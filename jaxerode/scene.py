@@ -775,6 +775,7 @@ ACID = {
     "reaction": Key(table(REACTION)),
     "distance": Key(POSITIVE, 1.0),
     "band": Key(POSITIVE, 3.0),
+    "etch_width": Key(POSITIVE, 1.5),
     "heat": Key(ANY_NUMBER, 0.0),
     "heat_capacity": Key(POSITIVE, 1.0),
     "temperature": Key(POSITIVE),
@@ -783,6 +784,7 @@ BODY_ACID = {
     "A": Key(NONNEGATIVE, _REQUIRED),
     "B": Key(NONNEGATIVE, 0.0),
     "molar_mass": Key(POSITIVE, 1.0),
+    "etch": Key(number(low=0.0, high=0.5), 0.0),
 }
 BUBBLES = {
     "gas": Key(string(), "gas"),
@@ -968,6 +970,11 @@ class Scene:
         if sed is not None:
             ground = [b.name for b in self.bodies if b.slot in sed.ground]
             solids += f", sediment in {sed.field!r}" + (f" (ground: {', '.join(ground)})" if ground else "")
+        reacting = [b.name for b in self.bodies if b.reacts]
+        if reacting:
+            solids += f", acid ({', '.join(reacting)})"
+        if self.config.bubbles is not None:
+            solids += ", bubbles"
         return (
             f"{self.name}: {g.ndim}D {shape} cells (spacing {h}), fields: {fields}, "
             f"{solids}, {self.frames} frames x {self.frame_dt:g} s = "
@@ -1374,6 +1381,7 @@ class BodyInfo:
         speed: its normal speed (world length/time; negative shrinks it).
         erodes: whether it has an ``erosion`` table (paper 5.1).
         ground: whether it catches sediment (``ground = true``, paper 5.2).
+        reacts: whether it has an ``acid`` table (paper 5.3).
     """
 
     name: str
@@ -1383,6 +1391,7 @@ class BodyInfo:
     speed: float
     erodes: bool = False
     ground: bool = False
+    reacts: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1755,7 +1764,16 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
                 erosion[key][slot] = law[key]
             erosion["tau_c"][slot] = _tau_c_map(law, body_grid, shape, f"{path}.erosion", ctx)
         info.append(
-            BodyInfo(names[i], slot, path, tuple(cells), b["speed"], b["erosion"] is not None, b["ground"])
+            BodyInfo(
+                names[i],
+                slot,
+                path,
+                tuple(cells),
+                b["speed"],
+                b["erosion"] is not None,
+                b["ground"],
+                b["acid"] is not None,
+            )
         )
     eroding = any(b.erodes for b in info)
     return _BuiltBodies(settings, stack, speed, tuple(info), erosion if eroding else None)
@@ -2000,9 +2018,16 @@ def _acid(t, bubbles_t, bodies_t, built: _BuiltBodies, raw, ctx):
         products=tuple(r["products"].items()),
         temperature=r["temperature"],
     )
-    config = acid_law.AcidConfig(reaction=reaction, distance=t["distance"], band=t["band"])
+    config = acid_law.AcidConfig(
+        reaction=reaction, distance=t["distance"], band=t["band"], etch_width=t["etch_width"]
+    )
     capacity = built.settings.capacity
-    per_body = {"A": np.zeros(capacity), "B": np.zeros(capacity), "molar_mass": np.ones(capacity)}
+    per_body = {
+        "A": np.zeros(capacity),
+        "B": np.zeros(capacity),
+        "molar_mass": np.ones(capacity),
+        "etch": np.zeros(capacity),
+    }
     for i, law in reacting:
         slot = built.info[i].slot
         for k, values in per_body.items():

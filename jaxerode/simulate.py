@@ -747,12 +747,18 @@ def _motion_text(scene: Scene, info, slot: int, state: world.State) -> tuple[str
     speed = float(np.asarray(scene.params.body_speed)[slot])
     erodes = info is not None and info.erodes
     ground = info is not None and info.ground and _phenomena(scene.config)
-    if not (erodes or ground):
+    reacts = info is not None and info.reacts and scene.config.acid is not None
+    if not (erodes or ground or reacts):
         return f"{path}.speed = {speed:g}", "the speed"
     causes = ([f"{path}.speed = {speed:g}"] if speed else []) + [f"{path}.erosion"] * erodes
-    causes += ["deposition on it (ground = true)"] * ground
+    causes += ["deposition on it (ground = true)"] * ground + [f"{path}.acid"] * reacts
     top = float(surface_speeds(scene.config, scene.params, state)[slot])
-    lower = f"{path}.erosion.k" if erodes else "the sediment's settling speed (sediment.radius)"
+    if erodes:
+        lower = f"{path}.erosion.k"
+    elif reacts:
+        lower = f"{path}.acid.A"
+    else:
+        lower = "the sediment's settling speed (sediment.radius)"
     return f"{' and '.join(causes)}: surface speed up to {top:.3g}", lower
 
 

@@ -539,8 +539,8 @@ def step(state: State, params: Params, config: Config) -> State:
     if bodies is not None and config.acid is not None:
         # strong acid (5.3): the reaction moves the surfaces in a split step of its own, so that
         # the acid, heat and gas it exchanges match the metal it dissolved exactly
-        speed = acid_law.surface_speed(bodies, scalars, g, params.acid, config.acid)
         before = bodies
+        bodies, speed = acid_law.react(bodies, scalars, g, params.acid, config.acid, dt)
         bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings)
         scalars, moles, sites = acid_law.exchange(before, bodies, scalars, g, params.acid, config.acid)
         if config.bubbles is not None:

@@ -111,6 +111,70 @@ def test_slab_corrodes_as_the_rate_law_with_depletion():
     assert acid_used == pytest.approx(V0 - acid_left, rel=0.02)
 
 
+def test_etched_slab_keeps_the_rate_law():
+    """With a share e = 0.3 of the metal taken from the surface layer's density (paper: "modify the
+    density at the surface"): the acid used still follows the rate law with depletion within 2% and
+    the 2:1 ratio within 1%, the density drops only near the surface, and the body lost exactly
+    what was exchanged (mass properties against moles given to the fluid, within 1%)."""
+    cfg, state, run = _bath()
+    params = je.make_params(
+        cfg,
+        kappa={"acid": 200.0, "gas": 0.0, "temperature": 0.0},
+        acid=dict(A=90.0, B=B_ACT, molar_mass=MOLAR, etch=0.3, temperature=350.0),
+    )
+    out = run(state, params)
+    _, acid_left = _analytic(90.0 * np.exp(-B_ACT / 350.0), 1.0)
+    cell = H * H
+    acid_used = float(jnp.sum(state.scalars["acid"] - out.scalars["acid"])) * cell
+    assert acid_used == pytest.approx(V0 - acid_left, rel=0.02)
+    metal = (
+        float(B.mass_properties(state.bodies).mass[0]) - float(B.mass_properties(out.bodies).mass[0])
+    ) / MOLAR
+    assert acid_used / metal == pytest.approx(NU, rel=0.01)
+    rho = np.asarray(out.bodies.density[0])
+    phi = np.asarray(out.bodies.phi[0])
+    assert np.all(rho[phi < -2 * H] == RHO)  # deep inside: untouched
+    assert np.min(rho[np.abs(phi) < H]) < 0.85 * RHO  # the surface layer: etched
+
+
+def test_etched_front_reaches_the_travelling_wave():
+    """The surface only (acid fixed at 1, no fluid step) over 10 cells of recession with e = 0.3:
+    the mass lost is R M S t within 1.5%; the front settles to the speed R M / rho_0 (within 2% over
+    the second half); behind it the density follows the steady profile rho_0 (1 - 2 e (1 - H(phi)))
+    of d rho / d phi = -2 e rho_0 delta(phi), so (1 - e) rho_0 at the surface, within 3% of rho_0."""
+    cfg, state, _ = _bath()
+    e, dt, steps = 0.3, 0.02, 120
+    params = je.make_params(cfg, acid=dict(A=90.0, B=B_ACT, molar_mass=MOLAR, etch=e, temperature=350.0))
+    scalars = dict(state.scalars, acid=jnp.ones_like(state.scalars["acid"]))
+
+    @jax.jit
+    def advance(bodies):
+        def one(b, i):
+            b, speed = A.react(b, scalars, cfg.grid, params.acid, cfg.acid, dt)
+            b, _ = B.advance_surfaces(b, speed, dt, cfg.bodies)
+            b = jax.lax.cond((i + 1) % 10 == 0, lambda b: B.reinitialise(b, 20), lambda b: b, b)
+            return b, None
+
+        return jax.lax.scan(one, bodies, jnp.arange(steps // 2))[0]
+
+    flux = 90.0 * np.exp(-B_ACT / 350.0) * MOLAR  # R M with [acid] = 1
+    m0 = float(B.mass_properties(state.bodies).mass[0])
+    half = advance(state.bodies)
+    end = advance(half)
+    lost = m0 - float(B.mass_properties(end).mass[0])
+    assert lost == pytest.approx(flux * WIDTH * dt * steps, rel=0.015)
+    speed = (_depth(end) - _depth(half)) / (dt * steps / 2)
+    assert speed == pytest.approx(flux / RHO, rel=0.02)
+    rho, phi = np.asarray(end.density[0, 8]), np.asarray(end.phi[0, 8])
+    w = cfg.acid.etch_width * H
+    x = np.clip(phi / w, -1, 1)
+    steady = RHO * (1 - 2 * e * (1 - 0.5 * (1 - x - np.sin(np.pi * x) / np.pi)))
+    passed = (phi > -3 * H) & (phi < 4 * H)  # the front started 10 cells further out
+    assert np.max(np.abs(rho - steady)[passed]) < 0.03 * RHO
+    at_surface = np.interp(0.0, phi, rho)
+    assert at_surface == pytest.approx((1 - e) * RHO, rel=0.03)
+
+
 def test_arrhenius_temperature_dependence():
     """Only T changes: the metal removed over a short run (depletion under 2%) changes by
     exp(-B/T2 + B/T1) within 1%."""
@@ -136,26 +200,30 @@ def test_heat_of_reaction_warms_the_acid():
 
 
 def test_gradients_wrt_arrhenius_constants():
-    """d(loss)/d(A, B) through 10 coupled steps with heat release and thermal feedback: reverse and
-    forward mode against float64 central differences (relative 1e-4)."""
+    """d(loss)/d(A, B, etch) through 10 coupled steps with heat release and thermal feedback:
+    reverse and forward mode against float64 central differences (relative 1e-4)."""
     cfg, state, _ = _bath(fixed_temperature=False, steps=10, shape=(16, 32))  # a shallow bath: fast
     weight = jnp.asarray(np.linspace(1.0, 2.0, NB[1]))
 
     def loss(theta):
-        a, b = theta
+        a, b, etch = theta
         p = je.make_params(
             cfg,
             kappa={"acid": 1.0, "gas": 0.0, "temperature": 0.1},
-            acid=dict(A=a, B=b, molar_mass=MOLAR, heat=3.0, heat_capacity=1.0, temperature=300.0),
+            acid=dict(A=a, B=b, molar_mass=MOLAR, etch=etch, heat=3.0, heat_capacity=1.0, temperature=300.0),
         )
         out = je.rollout(state, p, cfg, 10, chunk=5)
-        return jnp.sum(out.bodies.phi[0] * weight) + jnp.sum(out.scalars["acid"] ** 2)
+        return (
+            jnp.sum(out.bodies.phi[0] * weight)
+            + jnp.sum(out.scalars["acid"] ** 2)
+            + jnp.sum(out.bodies.density[0] * weight)
+        )
 
-    theta0 = jnp.array([200.0, 1500.0])
+    theta0 = jnp.array([200.0, 1500.0, 0.2])
     f = jax.jit(loss)
     rev = jax.jit(jax.grad(loss))(theta0)
-    for i in range(2):
-        e = jnp.zeros(2).at[i].set(1.0)
+    for i in range(3):
+        e = jnp.zeros(3).at[i].set(1.0)
         h = 1e-6 * float(theta0[i])
         fd = (f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h)
         fwd = jax.jvp(f, (theta0,), (e,))[1]

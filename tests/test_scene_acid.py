@@ -32,7 +32,13 @@ BASE = {
         "heat": 5.0,
         "heat_capacity": 2.0,
     },
-    "bubbles": {"capacity": 1024, "gas_per_bubble": 1e-4, "births_per_step": 64, "seed": 3, "rise_speed": 0.5},
+    "bubbles": {
+        "capacity": 1024,
+        "gas_per_bubble": 1e-4,
+        "births_per_step": 64,
+        "seed": 3,
+        "rise_speed": 0.5,
+    },
     # reinitialisation moves a box's corners a little and that mass is not exchanged: off here
     "solids": {"reinit_every": 0},
     "bodies": [
@@ -43,7 +49,7 @@ BASE = {
             "position": [0.25, 0.12],
             "shape": {"type": "box", "half_size": [0.15, 0.06]},
             "density": 10.0,
-            "acid": {"A": 0.5, "B": 0.0, "molar_mass": 2.0},
+            "acid": {"A": 0.5, "B": 0.0, "molar_mass": 2.0, "etch": 0.25},
         },
         {
             "name": "inert",
@@ -84,6 +90,9 @@ def test_acid_and_bubble_keys_parse_into_config_and_params():
     p = s.params.acid
     np.testing.assert_allclose(p.A, [0.5, 0.0])  # the inert body: A = 0
     np.testing.assert_allclose(p.molar_mass, [2.0, 1.0])
+    np.testing.assert_allclose(p.etch, [0.25, 0.0])
+    assert s.config.acid.etch_width == 1.5
+    assert "acid (metal), bubbles" in s.summary_line()
     assert (float(p.heat), float(p.heat_capacity)) == (5.0, 2.0)
     b = s.config.bubbles
     assert (b.gas, b.capacity, b.gas_per_bubble, b.births_per_step, b.seed) == ("gas", 1024, 1e-4, 64, 3)
@@ -121,6 +130,8 @@ def test_acid_and_bubble_keys_parse_into_config_and_params():
         ("bodies.0.acid.A", -0.5, r"bodies\[0\]\.acid\.A = -0\.5: must be >= 0"),
         ("bodies.0.acid.molar_mass", 0.0, r"bodies\[0\]\.acid\.molar_mass = 0\.0: must be positive"),
         ("bodies.0.acid.B", ..., None),  # B defaults to 0: valid
+        ("bodies.0.acid.etch", 0.6, r"bodies\[0\]\.acid\.etch = 0\.6: must be <= 0\.5"),
+        ("acid.etch_width", 0, r"acid\.etch_width = 0\.0: must be positive"),
         ("bubbles.gas", "acid", r"bubbles\.gas = \"acid\": is not a product of the reaction"),
         ("bubbles.capacity", 0, r"bubbles\.capacity = 0: must be >= 1"),
         ("bubbles.gas_per_bubble", -1e-4, r"bubbles\.gas_per_bubble = -0\.0001: must be positive"),

@@ -11,17 +11,25 @@ with ``[acid]`` (moles per volume) and ``T`` (temperature units, absolute) sampl
 outside the surface, ``A`` a surface rate constant (length/time) and ``B`` the activation
 temperature ``E_a / R_gas``. Units, which the paper's ``u = -(d[Mg]/dt) n`` leaves mixed:
 
-* the surface moves inward at ``R M / rho`` (length/time), ``M`` the metal's molar mass and ``rho``
-  the body's density field at that cell (mass per volume), so a less dense part of an
-  inhomogeneous body dissolves faster and the metal mass lost is ``R M`` per area per time;
+* the metal mass lost is ``R M`` per area per time, ``M`` the metal's molar mass. A share ``1 - e``
+  of it is lost by recession: the surface moves inward at ``(1 - e) R M / rho`` (length/time),
+  ``rho`` the body's density field (mass per volume) at the cell, so a less dense part of an
+  inhomogeneous body dissolves faster. The share ``e`` (``etch``, per body,
+  0 by default) is taken from the density field of the surface layer instead, the paper's "modify
+  the density at the surface of the metal": ``d rho / dt = -2 e R M delta(phi)``, ``delta`` a
+  sine-smoothed delta of half-width ``etch_width`` body cells. Because ``H - 1/2`` is odd and
+  ``delta`` even, ``integral delta H dphi = 1/2``, so the factor 2 makes the layer give up exactly
+  ``e R M`` per area. In a steady front the two shares settle to the density ``(1 - e) rho_0`` at
+  the surface and the undisturbed speed ``R M / rho_0``; a cell that the front has passed keeps
+  ``(1 - 2 e) rho_0``, so ``e`` is at most 1/2;
 * per mole of metal the acid field loses ``nu_acid`` moles (16; 2 for HCl), each product field gains
   its coefficient (H2 into the gas field: 1), and the temperature field gains ``q / c`` per mole
   per volume (17), ``q`` the heat of reaction (energy per mole) and ``c`` the fluid's volumetric
   heat capacity (energy per volume per temperature unit).
 
 Exchange is exact: the reaction moves the surface in a step of its own (operator splitting), and
-the moles that reacted are the body's mass change ``rho (H(phi_new) - H(phi_old)) dV / M`` per
-body cell (the smoothed Heaviside of the mass properties), given to the fluid one fluid cell
+the moles that reacted are the body's mass change ``(rho_old H(phi_old) - rho_new H(phi_new)) dV / M``
+per body cell (the smoothed Heaviside of the mass properties), given to the fluid one fluid cell
 outside the surface by the transpose of linear interpolation (see ``sediment.exchange_mass``). So
 acid consumed and metal removed keep the stoichiometric ratio to roundoff, whatever the level set
 does. Thermal diffusion is the temperature field's own kappa.
@@ -30,6 +38,7 @@ does. Thermal diffusion is the temperature field's own kappa.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
@@ -77,14 +86,17 @@ class AcidConfig:
         distance: where concentration and temperature are sampled and exchange happens, in fluid
             cells outside the surface.
         band: body cells either side of the surface where the speed is computed.
+        etch_width: half-width of the surface layer whose density the ``etch`` share lowers, in
+            body cells.
     """
 
     reaction: Reaction = Reaction()
     distance: float = 1.0
     band: float = 3.0
+    etch_width: float = 1.5
 
     def __post_init__(self):
-        for name in ("distance", "band"):
+        for name in ("distance", "band", "etch_width"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"AcidConfig.{name} must be positive, got {getattr(self, name)!r}")
 
@@ -96,6 +108,8 @@ class AcidParams(eqx.Module):
         A: ``(capacity,)`` Arrhenius constant of each body's surface (length/time); 0 = inert.
         B: ``(capacity,)`` activation temperature (temperature units).
         molar_mass: ``(capacity,)`` molar mass of the metal (mass/mole).
+        etch: ``(capacity,)`` share of the dissolved metal taken from the surface layer's density
+            rather than by recession (dimensionless, 0 to 1/2).
         heat: heat of reaction q per mole of metal (energy/mole).
         heat_capacity: volumetric heat capacity of the fluid (energy/(volume temperature)).
         temperature: the temperature used where ``Reaction.temperature`` is None.
@@ -104,15 +118,24 @@ class AcidParams(eqx.Module):
     A: Float[Array, " b"]
     B: Float[Array, " b"]
     molar_mass: Float[Array, " b"]
+    etch: Float[Array, " b"]
     heat: Float[Array, ""]
     heat_capacity: Float[Array, ""]
     temperature: Float[Array, ""]
 
 
 def make_params(
-    capacity: int, A=0.0, B=0.0, molar_mass=1.0, heat=0.0, heat_capacity=1.0, temperature=300.0, dtype=None
+    capacity: int,
+    A=0.0,
+    B=0.0,
+    molar_mass=1.0,
+    etch=0.0,
+    heat=0.0,
+    heat_capacity=1.0,
+    temperature=300.0,
+    dtype=None,
 ) -> AcidParams:
-    """AcidParams with ``A``, ``B`` and ``molar_mass`` broadcast to ``capacity`` bodies."""
+    """AcidParams with ``A``, ``B``, ``molar_mass`` and ``etch`` broadcast to ``capacity`` bodies."""
     dtype = jnp.result_type(float) if dtype is None else dtype
 
     def per_body(v, name):
@@ -128,6 +151,7 @@ def make_params(
         per_body(A, "A"),
         per_body(B, "B"),
         per_body(molar_mass, "molar_mass"),
+        per_body(etch, "etch"),
         scalar(heat, "heat"),
         scalar(heat_capacity, "heat_capacity"),
         scalar(temperature, "temperature"),
@@ -139,11 +163,9 @@ def rate_constant(A, B, T):
     return A * jnp.exp(-B / jnp.maximum(T, 1e-12))
 
 
-def surface_speed(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig):
-    """Normal speed ``-R M / rho`` (world length/time) at the body cells near each surface, 0 elsewhere.
-
-    ``R = A exp(-B/T) [acid]`` with acid and temperature sampled one fluid cell outside the surface.
-    """
+def _flux(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig):
+    """``R M`` (mass per world area per time) at every body cell, from the acid and temperature
+    one fluid cell outside its nearest surface point, and the band mask where the laws act."""
     d = bodies.ndim
     pad = (1,) * d
     points, _ = solid.surface_points(bodies, config.distance * grid.min_spacing)
@@ -153,11 +175,72 @@ def surface_speed(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams,
     else:
         temp = sample_cells(scalars[config.reaction.temperature], grid, points)
     k = rate_constant(params.A.reshape((-1,) + pad), params.B.reshape((-1,) + pad), temp)
-    moles = k * acid  # per area per time
-    speed = moles * params.molar_mass.reshape((-1,) + pad) / jnp.maximum(bodies.density, 1e-30)
     h = jnp.min(bodies.spacing, axis=1).reshape((-1,) + pad)
     near = (jnp.abs(bodies.phi) < config.band * h) & bodies.active.reshape((-1,) + pad)
+    return k * acid * params.molar_mass.reshape((-1,) + pad), near
+
+
+def _recession_speed(bodies, flux, near, params):
+    d = bodies.ndim
+    pad = (1,) * d
+    # The density that a recession of the front takes: rho weighted by the derivative of the mass
+    # weight H along the normal through the front (9 samples at half-cell steps over its support),
+    # so that the mass removed, the sum of rho dH, is the flux even where etching has made rho vary
+    # across the layer. One speed along each normal also keeps |grad phi| = 1 between
+    # reinitialisations (a cell's own rho would not: the etched outer cells would race ahead).
+    h = jnp.min(bodies.spacing, axis=1).reshape((-1,) + pad + (1,))
+    front, n = solid.surface_points(bodies, 0.0)
+    scale = bodies.frame.scale.reshape((-1,) + pad + (1,))
+    total = 0.0
+    weights = 0.0
+    for k in range(-4, 5):
+        offset = 0.5 * k  # body cells along the outward normal
+        w = _mass_weight_slope(offset)
+        rho_k = solid.sample_own(bodies, front + offset * h * scale * n, "density")
+        total = total + w * rho_k
+        weights = weights + w
+    rho = jnp.maximum(total / weights, 1e-30)
+    speed = (1.0 - params.etch.reshape((-1,) + pad)) * flux / rho
     return jnp.where(near, -speed, 0.0)
+
+
+def _mass_weight_slope(offset: float) -> float:
+    """``-dH/dphi`` of ``bodies.inside_fraction`` (width one cell) at ``offset`` cells, in 1/cells."""
+
+    def slope(x, w):
+        return 0.0 if abs(x) >= w else (1.0 + math.cos(math.pi * x / w)) / (2.0 * w)
+
+    return (4.0 * slope(offset, 1.0) - slope(offset, 2.0)) / 3.0
+
+
+def surface_speed(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig):
+    """Normal speed ``-(1 - e) R M / rho`` (world length/time) at the body cells near each surface,
+    0 elsewhere; ``R = A exp(-B/T) [acid]`` with acid and temperature sampled one fluid cell
+    outside the surface."""
+    flux, near = _flux(bodies, scalars, grid, params, config)
+    return _recession_speed(bodies, flux, near, params)
+
+
+def react(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams, config: AcidConfig, dt):
+    """The reaction's effect on the bodies over ``dt`` (time), before the surfaces move: the bodies
+    with the surface layer's density lowered by ``2 e R M delta(phi) dt`` (mass/world volume, never
+    below zero), and the normal speed ``-(1 - e) R M / rho`` of their surfaces (world
+    length/time) computed from that lowered density, ``(capacity, *shape)``.
+
+    The density goes first so that the recession's ``rho dH`` uses what the layer still holds; in
+    the other order a cell's etched and receded parts would overlap by ``drho dH`` and the body
+    would lose too little (9% of the etched share at 0.07 cells of recession per step).
+    """
+    pad = (1,) * bodies.ndim
+    flux, near = _flux(bodies, scalars, grid, params, config)
+    h = jnp.min(bodies.spacing, axis=1).reshape((-1,) + pad)
+    scale = bodies.frame.scale.reshape((-1,) + pad)
+    w = config.etch_width * h * scale
+    x = jnp.clip(bodies.phi * scale / w, -1.0, 1.0)
+    delta = (1.0 + jnp.cos(jnp.pi * x)) / (2.0 * w)  # world length^-1; 0 at |phi| >= w
+    rate = jnp.where(near, 2.0 * params.etch.reshape((-1,) + pad) * flux * delta, 0.0)
+    etched = eqx.tree_at(lambda b: b.density, bodies, jnp.maximum(bodies.density - rate * dt, 0.0))
+    return etched, _recession_speed(etched, flux, near, params)
 
 
 def exchange(
@@ -172,7 +255,7 @@ def exchange(
     cell = jnp.prod(before.spacing, axis=1) * before.frame.scale**d
     h_old = jax.vmap(solid.inside_fraction)(before.phi, before.spacing)
     h_new = jax.vmap(solid.inside_fraction)(after.phi, after.spacing)
-    mass = before.density * (h_old - h_new) * cell.reshape((-1,) + pad)
+    mass = (before.density * h_old - after.density * h_new) * cell.reshape((-1,) + pad)
     moles = jnp.where(before.active.reshape((-1,) + pad), mass / params.molar_mass.reshape((-1,) + pad), 0.0)
     points, _ = solid.surface_points(after, config.distance * grid.min_spacing)
     dtype = scalars[config.reaction.acid].dtype
