@@ -521,7 +521,7 @@ def child(args) -> None:
             result["jax_version"] = jax.__version__
             result["jax_backend"] = jax.default_backend()
             result["jaxerode_version"] = jaxerode.__version__
-    except Exception as err:  # noqa: BLE001  (reported as a result, so one broken case does not stop the run)
+    except Exception as err:
         import traceback
 
         traceback.print_exc()

@@ -3,6 +3,7 @@
     jaxerode run [SCENE] --out DIR [--frames N] [--resume] [--quiet]
     jaxerode scenes
     jaxerode check SCENE
+    jaxerode fit SCENE --target FILE --free NAMES --out DIR   (from the fitting package)
 
 SCENE is a ``.toml`` file or the name of a built-in scene (default ``plume``). Exit status: 0 on
 success, 2 for a bad scene or command line (one line on stderr, ``jaxerode: error: ...``), 1 when
@@ -50,7 +51,25 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("scenes", help="list the built-in scenes")
     c = sub.add_parser("check", help="validate a scene and print a one-line summary")
     c.add_argument("scene", metavar="SCENE", help="a .toml scene file or a built-in scene name")
+    for plugin in _plugins():
+        plugin.register(sub)
     return p
+
+
+def _plugins() -> list:
+    """Commands that other installed packages add (entry points in the group
+    ``jaxerode.commands``; the ``fitting`` package adds ``fit``). Each is a module with
+    ``NAME``, ``register(subparsers)`` and ``run(args) -> status``; the core never imports them
+    by name."""
+    from importlib.metadata import entry_points
+
+    found = []
+    for ep in entry_points(group="jaxerode.commands"):
+        try:
+            found.append(ep.load())
+        except ImportError:  # a broken plug-in must not take the core commands down with it
+            continue
+    return found
 
 
 def _fail(message: str, status: int) -> int:
@@ -71,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
             for name in builtin_scenes():
                 print(f"{name:12s} {builtin_description(name)}")
             return 0
+        for plugin in _plugins():
+            if args.command == plugin.NAME:
+                return plugin.run(args)
         scene = load_scene(args.scene)
         if args.command == "check":
             print(scene.summary_line())
@@ -101,6 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     except OSError as e:  # writing the outputs: a full disk, a read-only folder
         return _fail(f"{e.filename}: {e.strerror}" if e.filename else e, 1)
+    except RuntimeError as e:  # a fit that cannot go on (fitting.solve.FitError)
+        return _fail(e, 1)
+    except ValueError as e:  # a bad free-parameter name, target or camera (plug-in commands)
+        return _fail(e, 2)
 
 
 def _script() -> None:

@@ -1,0 +1,342 @@
+#!/usr/bin/env python
+"""Benchmark of the ``fitting`` package: parameter recovery, the cost of a gradient, and the memory
+of a long reverse-mode rollout.
+
+Prints one JSON object per case on stdout; progress goes to stderr. float64 throughout. Every line
+carries ``load_avg_1min_before`` (other work on the machine slows every case) and ``machine``.
+
+Cases:
+
+* ``erosion``, ``arrhenius``, ``settling``: recovery of known constants from synthetic targets (the
+  scenes of ``fitting.scenes``, targets simulated at the truth, the same set-up as the examples in
+  ``examples/fitting``): erosion k and tau_c of the flume (start 2x k, 0.5x tau_c), Arrhenius A and B
+  from baths at 300 K and 360 K (a ``Joint``; start 2x A, 0.5x B), the settling radius of the tank
+  (start 0.5x). Levenberg-Marquardt, forward-mode Jacobian. ``rel_err`` is the largest relative error
+  over the case's parameters, ``iterations`` the solver steps, ``wall_s`` the solve (after its
+  compile; ``total_wall_s`` includes the compile and the making of the target).
+* ``gradient_cost``: on the flume rolled out for ``--grad-steps`` steps (default 200 of 0.002 s;
+  both k and tau_c free, the SDF loss), the compiled time of one gradient over one compiled forward
+  rollout (the loss), median of ``--repeats`` runs, compile excluded: ``grad_over_forward_rev``
+  (``jax.grad``, target <= 3) and ``grad_over_forward_fwd`` (``jax.jacfwd`` with n = 2 parameters,
+  target <= 1 + n).
+* ``long_rollout_memory``: the peak resident memory of a reverse-mode gradient through ``--mem-steps``
+  steps (default 1000) of a 3D flume at 64^3 fluid cells with an eroding block, in a subprocess of
+  its own (``ru_maxrss`` of that process; its memory before the gradient, compilation excluded, is
+  ``rss_before_grad_mb``). Target: under 4 GiB at 1000 steps. Not part of ``--quick`` (minutes per
+  hundred steps on 2 cores); ``--mem-steps 50,100`` measures the scaling with fewer steps.
+
+Usage::
+
+    python benchmarks/fitting.py --quick           # recovery cases + gradient cost (under 5 minutes)
+    python benchmarks/fitting.py                   # also long_rollout_memory at 1000 steps
+    python benchmarks/fitting.py --cases long_rollout_memory --mem-steps 50,100 --mem-timeout 1200
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))  # the repository root holds the fitting package
+
+from common import load_avg, log, machine, peak_rss_mb
+
+CASES = ("erosion", "arrhenius", "settling", "gradient_cost", "long_rollout_memory")
+QUICK = ("erosion", "arrhenius", "settling", "gradient_cost")
+TAG = "@@fitting-bench "
+MEMORY_TARGET_MB = 4096.0
+
+
+def _x64():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    return jax
+
+
+def _synthetic(scene, truth, time_s):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from fitting.problem import Problem
+    from fitting.targets import Target
+
+    jax = _x64()
+    phi0 = np.asarray(scene.state.bodies.phi[0])
+    p = Problem(scene, list(truth), [Target(time_s, 0, "sdf", phi0)])
+    bodies = jax.jit(p.simulate)(jnp.asarray(p.parameters.theta(truth)))[-1]
+    return Target(time_s, 0, "sdf", np.asarray(bodies.phi[0]))
+
+
+def recovery(case: str, max_steps: int) -> dict:
+    """Fit one recovery case; ``rel_err``, ``iterations``, ``wall_s`` and more."""
+    _x64()
+    from fitting import scenes, solve
+    from fitting.problem import Joint, Problem
+
+    t0 = time.perf_counter()
+    if case == "erosion":
+        truth = {"erosion.k": 0.02, "erosion.tau_c": 1.5}
+        start = {"erosion.k": 0.04, "erosion.tau_c": 0.75}
+        scene = scenes.parse(scenes.flume(steps=20))
+        problem = Problem(scene, start, [_synthetic(scene, truth, 0.2)])
+    elif case == "arrhenius":
+        truth = {"acid.A": 60.0, "acid.B": 2000.0}
+        start = {"acid.A": 120.0, "acid.B": 1000.0}
+        parts = []
+        for temperature in (300.0, 360.0):
+            scene = scenes.parse(scenes.bath(temperature))
+            parts.append(Problem(scene, start, [_synthetic(scene, truth, 0.4)]))
+        problem = Joint(parts)
+    elif case == "settling":
+        truth = {"sediment.radius": 1.0e-4}  # the fit's values use the canonical name
+        start = {"settling.radius": 0.5e-4}  # the alias
+        scene = scenes.parse(scenes.tank(steps=30))
+        problem = Problem(scene, start, [_synthetic(scene, truth, 1.5)])
+    else:
+        raise ValueError(case)
+    result = solve.fit(problem, "levenberg_marquardt", max_steps=max_steps)
+    rel = {k: abs(float(result.values[k]) / v - 1) for k, v in truth.items()}
+    return {
+        "rel_err": max(rel.values()),
+        "rel_err_each": rel,
+        "iterations": result.iterations,
+        "converged": result.converged,
+        "reason": result.reason,
+        "wall_s": round(result.wall_s, 3),
+        "s_per_iteration": round(result.wall_s / max(result.iterations, 1), 4),
+        "total_wall_s": round(time.perf_counter() - t0, 2),
+        "values": {k: float(v) for k, v in result.values.items()},
+        "truth": truth,
+        "start": start,
+        "solver": result.solver,
+        "mode": result.mode,
+    }
+
+
+def _median_time(fn, x, repeats):
+    import jax
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), min(times), max(times)
+
+
+def gradient_cost(steps: int, repeats: int) -> dict:
+    """Compiled gradient time over compiled forward time, reverse and forward mode."""
+    jax = _x64()
+    import jax.numpy as jnp
+    import numpy as np
+
+    from fitting import scenes
+    from fitting.problem import Problem
+    from fitting.targets import Target
+
+    dt = 0.002
+    scene = scenes.parse(scenes.flume(steps=steps, dt=dt))
+    shrunk = np.asarray(scene.state.bodies.phi[0]) + 0.01  # a target 0.6 cells inside the start
+    problem = Problem(scene, ["erosion.k", "erosion.tau_c"], [Target(steps * dt, 0, "sdf", shrunk)])
+    theta = jnp.asarray(problem.theta0())
+    n = int(theta.shape[0])
+    out = {
+        "steps": steps,
+        "dt": dt,
+        "grid": [32, 16],
+        "body_cells": [24, 20],
+        "n_params": n,
+        "repeats": repeats,
+    }
+    fns = {
+        "forward": jax.jit(problem.loss),
+        "rev": jax.jit(jax.grad(problem.loss)),
+        "fwd": jax.jit(jax.jacfwd(problem.loss)),
+    }
+    med = {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        value = jax.block_until_ready(fn(theta))
+        out[f"compile_s_{name}"] = round(time.perf_counter() - t0, 2)
+        if not np.all(np.isfinite(np.asarray(value))):
+            out["finite"] = False
+        m, lo, hi = _median_time(fn, theta, repeats)
+        med[name] = m
+        out[f"ms_{name}"] = round(1e3 * m, 2)
+        out[f"ms_{name}_min"] = round(1e3 * lo, 2)
+        out[f"ms_{name}_max"] = round(1e3 * hi, 2)
+        log(f"  {name}: compile {out[f'compile_s_{name}']} s, median {out[f'ms_{name}']} ms")
+    out.setdefault("finite", True)
+    out["grad_over_forward_rev"] = round(med["rev"] / med["forward"], 3)
+    out["grad_over_forward_fwd"] = round(med["fwd"] / med["forward"], 3)
+    out["target_rev"] = 3.0
+    out["target_fwd"] = 1.0 + n
+    out["meets_target"] = bool(
+        out["grad_over_forward_rev"] <= 3.0 and out["grad_over_forward_fwd"] <= 1.0 + n
+    )
+    return out
+
+
+def flume3d(steps: int, n: int = 64, dt: float = 0.005) -> dict:
+    """A 3D flume like ``fitting.scenes.flume``: ``n^3`` fluid cells over a 1 m cube, inflow 1 m/s
+    along x, an eroding box of 24 x 20 x 24 body cells (1/64 m) on the floor."""
+    return {
+        "scene": {"name": "fit_flume3d", "description": "a block eroding in a 3D channel flow"},
+        "grid": {"shape": [n, n, n], "size": [1.0, 1.0, 1.0]},
+        "time": {"frames": 1, "frame_dt": dt * steps, "dt": dt},
+        "fluid": {"pressure_predictor": False},
+        "boundaries": {
+            "x_lower": {"kind": "inflow", "speed": 1.0},
+            "x_upper": "open",
+            "y_upper": {"kind": "wall", "slip": True},
+            "z_lower": {"kind": "wall", "slip": True},
+            "z_upper": {"kind": "wall", "slip": True},
+        },
+        "bodies": [
+            {
+                "name": "block",
+                "cells": [24, 20, 24],
+                "spacing": 1 / 64,
+                "position": [0.4, 0.1, 0.5],
+                "shape": {"type": "box", "half_size": [0.1, 0.07, 0.1]},
+                "erosion": {"k": 0.02, "tau_c": 1.5, "K": 1.0, "m": 0.5},
+            }
+        ],
+    }
+
+
+def memory_child(steps: int, chunk: int | None) -> dict:
+    """In its own process: one reverse-mode gradient of the SDF loss through ``steps`` 3D steps."""
+    jax = _x64()
+    import jax.numpy as jnp
+    import numpy as np
+
+    from fitting import scenes
+    from fitting.problem import Problem
+    from fitting.targets import Target
+
+    dt = 0.005
+    t0 = time.perf_counter()
+    scene = scenes.parse(flume3d(steps, dt=dt))
+    shrunk = np.asarray(scene.state.bodies.phi[0]) + 0.005
+    problem = Problem(
+        scene, ["erosion.k", "erosion.tau_c"], [Target(steps * dt, 0, "sdf", shrunk)], chunk=chunk
+    )
+    theta = jnp.asarray(problem.theta0())
+    grad = jax.jit(jax.grad(problem.loss))
+    compiled = grad.lower(theta).compile()
+    compile_s = time.perf_counter() - t0
+    before = peak_rss_mb()
+    t1 = time.perf_counter()
+    g = np.asarray(jax.block_until_ready(compiled(theta)))
+    run_s = time.perf_counter() - t1
+    return {
+        "steps": steps,
+        "dt": dt,
+        "grid": [64, 64, 64],
+        "body_cells": [24, 20, 24],
+        "chunk": chunk or max(1, int(steps**0.5)),
+        "dtype": str(theta.dtype),
+        "rss_before_grad_mb": round(before, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "compile_s": round(compile_s, 1),
+        "grad_s": round(run_s, 1),
+        "s_per_step": round(run_s / steps, 3),
+        "grad": [float(x) for x in g],
+        "finite": bool(np.all(np.isfinite(g))),
+    }
+
+
+def long_rollout_memory(steps: int, timeout: float, chunk: int | None) -> dict:
+    cmd = [sys.executable, __file__, "--child-memory", str(steps)] + (
+        ["--chunk", str(chunk)] if chunk else []
+    )
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired as e:
+        return {
+            "steps": steps,
+            "error": f"timed out after {timeout:.0f} s",
+            "stderr_tail": (e.stderr or b"")[-300:].decode()
+            if isinstance(e.stderr, bytes)
+            else str(e.stderr)[-300:],
+            "child_peak_rss_mb_so_far": round(
+                resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0, 1
+            ),
+        }
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(TAG)]
+    if proc.returncode or not lines:
+        return {"steps": steps, "error": proc.stderr[-600:], "returncode": proc.returncode}
+    out = json.loads(lines[-1][len(TAG) :])
+    out["child_wall_s"] = round(time.perf_counter() - t0, 1)
+    if steps >= 1000:
+        out["target_mb"] = MEMORY_TARGET_MB
+        out["meets_target"] = out["peak_rss_mb"] < MEMORY_TARGET_MB
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--quick", action="store_true", help="recovery cases and gradient cost only (under 5 minutes)"
+    )
+    ap.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
+    ap.add_argument("--max-steps", type=int, default=30, help="most solver steps per recovery fit")
+    ap.add_argument("--grad-steps", type=int, default=200, help="rollout steps of gradient_cost")
+    ap.add_argument("--repeats", type=int, default=None, help="timed runs per function of gradient_cost")
+    ap.add_argument("--mem-steps", default="1000", help="comma-separated step counts of long_rollout_memory")
+    ap.add_argument("--mem-timeout", type=float, default=3600.0, help="seconds per long_rollout_memory run")
+    ap.add_argument("--chunk", type=int, default=None, help="checkpoint interval of long_rollout_memory")
+    ap.add_argument("--child-memory", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child_memory:
+        print(TAG + json.dumps(memory_child(args.child_memory, args.chunk)), flush=True)
+        return 0
+    cases = [c.strip() for c in args.cases.split(",")] if args.cases else list(QUICK if args.quick else CASES)
+    for c in cases:
+        if c not in CASES:
+            ap.error(f"unknown case {c!r}; cases: {', '.join(CASES)}")
+    repeats = args.repeats or (3 if args.quick else 7)
+    info = machine()
+    failed = 0
+    t_all = time.perf_counter()
+    for case in cases:
+        runs = [int(s) for s in args.mem_steps.split(",")] if case == "long_rollout_memory" else [None]
+        for steps in runs:
+            log(f"[fitting bench] {case}{'' if steps is None else f' {steps} steps'} ...")
+            row = {"case": case, "load_avg_1min_before": load_avg()}
+            t0 = time.perf_counter()
+            try:
+                if case in ("erosion", "arrhenius", "settling"):
+                    row.update(recovery(case, args.max_steps))
+                elif case == "gradient_cost":
+                    row.update(gradient_cost(args.grad_steps, repeats))
+                else:
+                    row.update(long_rollout_memory(steps, args.mem_timeout, args.chunk))
+            except Exception as e:  # report and go on with the other cases
+                row["error"] = f"{type(e).__name__}: {e}"[:600]
+            if "error" in row:
+                failed += 1
+            row["case_wall_s"] = round(time.perf_counter() - t0, 1)
+            row["load_avg_1min_after"] = load_avg()
+            if case != "long_rollout_memory":
+                row["peak_rss_mb"] = round(peak_rss_mb(), 1)  # this process so far
+            row["machine"] = info
+            print(json.dumps(row), flush=True)
+            log(f"  done in {row['case_wall_s']} s")
+    log(f"[fitting bench] all done in {time.perf_counter() - t_all:.0f} s")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

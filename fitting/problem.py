@@ -1,0 +1,351 @@
+"""A fitting problem: a scene, its free parameters, targets at times, and the differentiable
+rollout and residuals between them.
+
+The rollout is ``jaxerode.rollout`` from the scene's initial state with a fixed step ``dt``, one
+segment per target time, each checkpointed every ``chunk`` steps: reverse-mode memory grows with
+``steps / chunk + chunk`` states rather than ``steps``. It runs under ``jax.jvp`` (forward mode,
+what Gauss-Newton and Levenberg-Marquardt linearise with by default) and ``jax.grad`` (reverse
+mode, for maps with many entries). Everything here is the differentiated inner loop; topology
+changes are not part of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxerode as je
+from jaxerode import bodies as solid
+from jaxerode import scene as sc
+from jaxerode import simulate
+
+from . import losses
+from .free import Parameters, parameters
+
+RESIDUALS = ("sdf", "occupancy", "surface", "silhouette")
+
+
+def fixed_dt(scene: sc.Scene) -> float:
+    """The step (s) a fit uses: ``time.dt`` when the scene fixes it, else the step the first frame
+    of ``jaxerode run`` would take (the CFL choice on the initial state)."""
+    if scene.dt is not None:
+        return float(scene.dt)
+    speed = simulate.speed_bound(scene.config, scene.state, scene.params)
+    return scene.frame_dt / simulate.substeps(scene, speed)
+
+
+@dataclasses.dataclass(frozen=True)
+class Regulariser:
+    """A penalty on a free map: ``weight * smoothness`` (finite differences per cell) and a range
+    ``[lo, hi]`` (physical units) outside which it grows linearly.
+
+    Attributes:
+        name: the free parameter (a map, e.g. ``bodies.rock.erosion.tau_c_map``).
+        smoothness: weight of the first differences (per cell) of the map over its typical value.
+        lo, hi: the range; None for no range penalty.
+        range_weight: weight of the range penalty.
+    """
+
+    name: str
+    smoothness: float = 0.0
+    lo: float | None = None
+    hi: float | None = None
+    range_weight: float = 1.0
+
+
+def _chunk(steps: int) -> int:
+    """Checkpoint chunk for a rollout of ``steps``: a divisor near ``sqrt(steps)`` when there is one
+    (a remainder chunk would compile the step a second time), else ``sqrt(steps)``."""
+    root = max(1, int(math.sqrt(steps)))
+    best = max((d for d in range(1, 2 * root + 1) if steps % d == 0), key=lambda d: -abs(d - root))
+    return best if best >= root // 2 else root
+
+
+class Problem:
+    """A fit: ``scene``, free parameters, ``targets`` (``fitting.targets.Target``), residual kinds.
+
+    Args:
+        scene: a parsed scene (its initial state is the start of every rollout).
+        free: free-parameter names, or a dict (see ``fitting.free.parameters``).
+        targets: one or more targets, each at its own time (s).
+        residual: how a shape target is compared: ``"sdf"`` (narrow-band signed-distance
+            difference), ``"occupancy"`` (smoothed occupancy), ``"surface"`` (two-sided surface
+            residual). Silhouette targets always use the silhouette residual.
+        band: narrow band of the SDF residual, in body cells.
+        width: smoothing width of occupancies and silhouettes, in body cells.
+        chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``).
+        dt: the step (s); default ``fixed_dt(scene)``.
+        regularisers: penalties on free maps.
+        samples: points per pixel ray of a 3D silhouette.
+    """
+
+    def __init__(
+        self,
+        scene: sc.Scene,
+        free,
+        targets,
+        residual: str = "sdf",
+        band: float = 3.0,
+        width: float = 1.0,
+        chunk: int | None = None,
+        dt: float | None = None,
+        regularisers=(),
+        samples: int = 48,
+    ):
+        if residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {', '.join(RESIDUALS)}, got {residual!r}")
+        if scene.state.bodies is None:
+            raise ValueError(f"scene {scene.name!r} has no [[bodies]]: there is no shape to fit")
+        self.scene = scene
+        self.parameters: Parameters = parameters(scene, free)
+        targets = tuple(sorted(targets, key=lambda t: t.time))
+        if not targets:
+            raise ValueError("a fit needs at least one target")
+        self.dt = fixed_dt(scene) if dt is None else float(dt)
+        if not self.dt > 0:
+            raise ValueError(f"dt must be positive, got {self.dt!r}")
+        steps = []
+        for t in targets:
+            n = t.time / self.dt
+            if t.time <= 0 or abs(n - round(n)) > 1e-6 * max(1.0, n):
+                raise ValueError(
+                    f"target at time {t.time:g} s: must be a positive multiple of the step dt = {self.dt:g} s"
+                )
+            steps.append(round(n))
+        self.targets = targets
+        self.steps = tuple(steps)
+        self.residual = residual
+        self.band, self.width, self.samples = float(band), float(width), int(samples)
+        self.chunk = chunk
+        names = self.parameters.names
+        for r in regularisers:
+            if r.name not in names:
+                raise ValueError(f"regulariser for {r.name!r}: not a free parameter ({', '.join(names)})")
+        self.regularisers = tuple(regularisers)
+        dtype = scene.state.pressure.dtype
+        # per slot: the smallest cell (local length) and the frame's scale (world per local)
+        self._h = np.min(np.asarray(scene.state.bodies.spacing), axis=1)
+        self._scale = np.asarray(scene.state.bodies.frame.scale, float).reshape(-1)
+        self._state0 = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(self.dt, dtype))
+        self._surface_points = {}
+        for i, t in enumerate(targets):
+            if residual == "surface" and t.kind == "sdf":
+                self._surface_points[i] = losses.target_surface_points(
+                    t.data, scene.state.bodies, t.slot, with_areas=True
+                )
+
+    # -----------------------------------------------------------------------------------------
+
+    @property
+    def size(self) -> int:
+        """Entries of ``theta``."""
+        return self.parameters.size
+
+    def theta0(self) -> np.ndarray:
+        """The start (the free parameters' start values)."""
+        return self.parameters.theta()
+
+    def params(self, theta) -> je.Params:
+        """The scene's Params with the free parameters set from ``theta``."""
+        return self.parameters.apply(self.scene.params, theta)
+
+    def simulate(self, theta):
+        """The bodies at every target time (a tuple, in the targets' order)."""
+        params = self.params(theta)
+        state, out, done = self._state0, [], 0
+        for n in self.steps:
+            if n > done:
+                seg = n - done
+                chunk = self.chunk or _chunk(seg)
+                state = je.rollout(state, params, self.scene.config, seg, chunk=min(chunk, seg))
+                done = n
+            out.append(state.bodies)
+        return tuple(out)
+
+    def _target_residual(self, i, bodies: solid.Bodies):
+        t = self.targets[i]
+        h = float(self._h[t.slot])
+        phi = bodies.phi[t.slot]
+        target = jnp.asarray(t.data, phi.dtype)
+        scale = math.sqrt(t.weight)
+        world = self.width * h * float(self._scale[t.slot])
+        if t.kind == "silhouette":
+            mask = losses.silhouette(bodies, t.slot, t.camera, world, self.samples)
+            return scale * losses.silhouette_residual(mask, target)
+        if self.residual == "sdf":
+            return scale * losses.sdf_residual(phi, target, self.band * h) / h
+        if self.residual == "occupancy":
+            return scale * losses.occupancy_residual(phi, target, self.width * h)
+        points, areas = self._surface_points[i]
+        r = losses.surface_residual(
+            phi, bodies, t.slot, jnp.asarray(points, phi.dtype), target, world, jnp.asarray(areas, phi.dtype)
+        )
+        # in body cells, root-mean-square over the target's surface
+        return scale * r / (h * float(self._scale[t.slot]) * math.sqrt(float(np.sum(areas))))
+
+    def _regularisation(self, theta):
+        out = []
+        values = {}
+        for f, t in zip(self.parameters.items, self.parameters._split(theta)):
+            values[f.name] = (f, f.to_physical(t))
+        for r in self.regularisers:
+            f, v = values[r.name]
+            typical = float(np.mean(np.abs(f.start))) or 1.0
+            if r.smoothness:
+                h = np.ones(len(f.shape)) if f.shape else np.ones(1)
+                out.append(math.sqrt(r.smoothness) * losses.smoothness_residual(v / typical, h))
+            if r.lo is not None or r.hi is not None:
+                lo = -jnp.inf if r.lo is None else r.lo
+                hi = jnp.inf if r.hi is None else r.hi
+                out.append(math.sqrt(r.range_weight) * losses.range_residual(v, lo, hi).reshape(-1) / typical)
+        return out
+
+    def residuals(self, theta):
+        """One flat residual vector over all targets (dimensionless: body cells for distances) and
+        the regularisers; the least-squares objective is ``0.5 |r|^2``."""
+        return self.residuals_of(self.simulate(theta), theta)
+
+    def residuals_of(self, bodies, theta):
+        """``residuals`` for bodies already simulated (``simulate(theta)``): several problems with
+        the same scene and target times can share one rollout."""
+        parts = [self._target_residual(i, b).reshape(-1) for i, b in enumerate(bodies)]
+        parts += [p.reshape(-1) for p in self._regularisation(theta)]
+        return jnp.concatenate(parts)
+
+    def loss(self, theta):
+        """``0.5 |residuals|^2`` (a scalar, for minimisers)."""
+        r = self.residuals(theta)
+        return 0.5 * jnp.sum(r * r)
+
+    @property
+    def jitted_simulate(self):
+        """``simulate``, jitted once per problem."""
+        if not hasattr(self, "_jsim"):
+            self._jsim = jax.jit(self.simulate)
+        return self._jsim
+
+    @property
+    def jitted_loss(self):
+        """``loss``, jitted once per problem."""
+        if not hasattr(self, "_jloss"):
+            self._jloss = jax.jit(self.loss)
+        return self._jloss
+
+    def iou(self, theta, soft: bool = False) -> list[float]:
+        """IoU of each target with the simulation at ``theta``, a report, not a loss: of the
+        binary silhouettes (mask > 1/2) or insides (``phi < 0``), or with ``soft`` of the soft
+        masks and smoothed occupancies the losses use."""
+        bodies = self.jitted_simulate(jnp.asarray(theta))
+        out = []
+        for t, b in zip(self.targets, bodies):
+            h = float(self._h[t.slot])
+            if t.kind == "silhouette":
+                world = self.width * h * float(self._scale[t.slot])
+                a = np.asarray(losses.silhouette(b, t.slot, t.camera, world, self.samples))
+                target = np.asarray(t.data, float)
+            else:
+                phi = np.asarray(b.phi[t.slot])
+                a = (
+                    np.asarray(losses.occupancy(jnp.asarray(phi), self.width * h))
+                    if soft
+                    else (phi < 0) * 1.0
+                )
+                target = np.asarray(t.data, float)
+                target = (
+                    np.asarray(losses.occupancy(jnp.asarray(target), self.width * h))
+                    if soft
+                    else (target < 0) * 1.0
+                )
+            if not soft:
+                a, target = (a > 0.5) * 1.0, (target > 0.5) * 1.0
+            out.append(float(losses.soft_iou(jnp.asarray(a), jnp.asarray(target))))
+        return out
+
+    def values(self, theta) -> dict:
+        """Name -> physical value of every free parameter at ``theta``."""
+        return self.parameters.physical(theta)
+
+
+def jitted(problem: Problem):
+    """``(residuals, loss)`` of ``problem``, jitted once (theta -> vector, theta -> scalar)."""
+    return jax.jit(problem.residuals), jax.jit(problem.loss)
+
+
+class Joint:
+    """Several problems (experiments: the same material under other conditions, e.g. two bath
+    temperatures) fitted together: one ``theta`` for the free parameters they share, their
+    residuals stacked. Every problem must name the same free parameters with the same transforms;
+    the start values are the first problem's."""
+
+    def __init__(self, problems):
+        problems = tuple(problems)
+        if not problems:
+            raise ValueError("Joint needs at least one problem")
+        first = problems[0].parameters
+        for i, p in enumerate(problems[1:], 1):
+            if p.parameters.names != first.names:
+                raise ValueError(
+                    f"Joint: problem {i} frees {', '.join(p.parameters.names)}, problem 0 frees "
+                    f"{', '.join(first.names)}: they must free the same parameters"
+                )
+            for a, b in zip(first.items, p.parameters.items):
+                if (a.transform, a.bounds, a.shape) != (b.transform, b.bounds, b.shape):
+                    raise ValueError(f"Joint: {a.name} has another transform or shape in problem {i}")
+        # one start for all: the others' thetas are measured from the first's start values
+        self.problems = problems
+        self.parameters = first
+        self.scene = problems[0].scene
+        self.targets = tuple(t for p in problems for t in p.targets)
+
+    @property
+    def size(self) -> int:
+        return self.parameters.size
+
+    def theta0(self) -> np.ndarray:
+        return self.parameters.theta()
+
+    def _local(self, p: Problem, theta):
+        # the same physical values in problem p's own transform (its start may differ)
+        if p.parameters is self.parameters:
+            return theta
+        out = []
+        for a, b, t in zip(self.parameters.items, p.parameters.items, self.parameters._split(theta)):
+            out.append(jnp.reshape(_retheta(b, a.to_physical(t)), (-1,)))
+        return jnp.concatenate(out)
+
+    def residuals(self, theta):
+        return jnp.concatenate([p.residuals(self._local(p, theta)) for p in self.problems])
+
+    def loss(self, theta):
+        r = self.residuals(theta)
+        return 0.5 * jnp.sum(r * r)
+
+    @property
+    def jitted_loss(self):
+        if not hasattr(self, "_jloss"):
+            self._jloss = jax.jit(self.loss)
+        return self._jloss
+
+    def iou(self, theta, soft: bool = False) -> list[float]:
+        return [x for p in self.problems for x in p.iou(self._local(p, jnp.asarray(theta)), soft)]
+
+    def values(self, theta) -> dict:
+        return self.parameters.physical(theta)
+
+
+def _retheta(f, x):
+    """``f``'s theta for the physical value ``x`` (traceable inverse of ``to_physical``)."""
+    x0 = jnp.asarray(f.start, x.dtype)
+    if f.transform == "log":
+        return jnp.log(x / x0)
+    if f.transform == "bounded":
+        lo, hi = f.bounds
+        q = (x - lo) / (hi - lo)
+        return jnp.log(q / (1 - q)) - jnp.asarray(f._logit0(), x.dtype)
+    scale = jnp.where(jnp.abs(x0) > 0, jnp.abs(x0), 1.0)
+    return (x - x0) / scale

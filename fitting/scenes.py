@@ -1,0 +1,121 @@
+"""Small scenes for fitting (as scene dicts, parsed by ``jaxerode.scene.parse_scene``): the
+examples, tests and the benchmark share them so that each is compiled once per process.
+
+Each is sized for a 2-core CPU: a fluid grid of a few hundred cells and tens of steps, with the
+constant to be fitted moving the surface by one to a few body cells.
+"""
+
+from __future__ import annotations
+
+import copy
+
+from jaxerode import scene as sc
+
+
+def flume(steps: int = 20, k: float = 0.02, tau_c: float = 1.5, dt: float = 0.01) -> dict:
+    """2D: a channel flow (inflow 1 m/s) over a block that erodes (paper 5.1). SI units."""
+    return {
+        "scene": {"name": "fit_flume", "description": "a block eroding in a channel flow"},
+        "grid": {"shape": [32, 16], "size": [1.0, 0.5]},
+        "time": {"frames": 1, "frame_dt": dt * steps, "dt": dt},
+        "fluid": {"pressure_predictor": False},
+        "boundaries": {
+            "x_lower": {"kind": "inflow", "speed": 1.0},
+            "x_upper": "open",
+            "y_upper": {"kind": "wall", "slip": True},
+        },
+        "bodies": [
+            {
+                "name": "block",
+                "cells": [24, 20],
+                "spacing": 1 / 64,
+                "position": [0.4, 0.1],
+                "shape": {"type": "box", "half_size": [0.1, 0.07]},
+                "erosion": {"k": k, "tau_c": tau_c, "K": 1.0, "m": 0.5},
+            }
+        ],
+    }
+
+
+def bath(temperature: float = 330.0, steps: int = 20, A: float = 60.0, B: float = 2000.0, heat=None) -> dict:
+    """2D: a metal slab under a still acid bath at a fixed temperature (paper 5.3); with ``heat``
+    a temperature field that the reaction heats instead."""
+    fields = [
+        {"name": "acid", "kappa": 20.0, "initial": 1.0},
+        {"name": "gas", "diffuse": False},
+    ]
+    acid = {"temperature": temperature}
+    if heat is not None:
+        fields.append({"name": "temperature", "kappa": 1e-3, "initial": temperature})
+        acid = {"reaction": {"temperature": "temperature"}, "heat": heat, "heat_capacity": 1.0}
+    return {
+        "scene": {"name": "fit_bath", "description": "a metal slab corroding in an acid bath"},
+        "grid": {"shape": [16, 32], "size": [0.25, 0.5]},
+        "time": {"frames": 1, "frame_dt": 0.02 * steps, "dt": 0.02},
+        "fluid": {"gravity": [0.0, 0.0]},
+        "fields": fields,
+        "acid": acid,
+        "bodies": [
+            {
+                "name": "metal",
+                "cells": [16, 16],
+                "spacing": 1 / 64,
+                "position": [0.125, 0.0],
+                "origin": [-0.125, 0.0],
+                "shape": {"type": "plane", "centre": [0.0, 0.15], "normal": [0.0, 1.0]},
+                "density": 4.5,
+                "acid": {"A": A, "B": B, "molar_mass": 1.0},
+            }
+        ],
+    }
+
+
+def tank(steps: int = 30, radius: float = 1.0e-4, hindered: str = "paper") -> dict:
+    """2D: suspended sand in still water settles onto a ground bed that grows (paper 5.2)."""
+    return {
+        "scene": {"name": "fit_tank", "description": "sand settling onto a bed"},
+        "grid": {"shape": [16, 32], "size": [0.1, 0.2]},
+        "time": {"frames": 1, "frame_dt": 0.05 * steps, "dt": 0.05},
+        "fluid": {"gravity": [0.0, -9.81]},
+        "fields": [
+            {
+                "name": "sediment",
+                "diffuse": False,
+                "initial": [
+                    {"shape": "box", "centre": [0.05, 0.09], "half_size": [0.06, 0.05], "value": 200.0}
+                ],
+            }
+        ],
+        "sediment": {
+            "radius": radius,
+            "particle_density": 2650.0,
+            "fluid_density": 1000.0,
+            "viscosity": 1e-3,
+            "hindered": hindered,
+            "distance": 0.5,
+        },
+        "bodies": [
+            {
+                "name": "bed",
+                "cells": [16, 16],
+                "spacing": 0.1 / 16,
+                "position": [0.05, 0.0],
+                "origin": [-0.05, -0.02],
+                "density": 1600.0,
+                "ground": True,
+                "shape": {"type": "plane", "centre": [0.0, 0.02], "normal": [0.0, 1.0]},
+            }
+        ],
+    }
+
+
+def parse(scene: dict, **edits) -> sc.Scene:
+    """``scene`` parsed, after setting dotted ``edits`` (``{"time.dt": 0.02}``)."""
+    raw = copy.deepcopy(scene)
+    for path, value in edits.items():
+        node = raw
+        keys = path.split(".")
+        for k in keys[:-1]:
+            node = node[int(k)] if isinstance(node, list) else node.setdefault(k, {})
+        node[keys[-1]] = value
+    return sc.parse_scene(raw)

@@ -1,0 +1,267 @@
+"""fitting: recovery of erosion, Arrhenius and settling constants from synthetic targets made by the
+simulator at known values, gradients of every loss against float64 central differences in both
+modes, art direction by a silhouette, and the ways a fit stops."""
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fitting import losses, scenes, solve
+from fitting.problem import Joint, Problem
+from fitting.targets import Camera, Target
+
+
+@functools.cache
+def _flume():
+    return scenes.parse(scenes.flume(steps=20))
+
+
+@functools.cache
+def _tank():
+    return scenes.parse(scenes.tank(steps=30))
+
+
+def _synthetic(scene, free_truth, time, kind="sdf", camera=None):
+    """The body's shape at ``time`` simulated at the true values: an SDF target (or a silhouette)."""
+    p = Problem(scene, list(free_truth), [Target(time, 0, "sdf", np.asarray(scene.state.bodies.phi[0]))])
+    bodies = jax.jit(p.simulate)(jnp.asarray(p.parameters.theta(free_truth)))[-1]
+    if kind == "sdf":
+        return Target(time, 0, "sdf", np.asarray(bodies.phi[0]))
+    mask = losses.silhouette(bodies, 0, camera, float(np.min(np.asarray(scene.state.bodies.spacing[0]))))
+    return Target(time, 0, "silhouette", (np.asarray(mask) > 0.5).astype(float), camera)
+
+
+def _rel_err(values, truth):
+    return max(abs(values[k] / v - 1) for k, v in truth.items())
+
+
+def test_erosion_k_and_tau_c_recovered():
+    """Erosion k and tau_c from one eroded shape, started from twice and half of them: within 1%
+    in at most 30 Levenberg-Marquardt iterations (forward mode)."""
+    scene = _flume()
+    truth = {"erosion.k": 0.02, "erosion.tau_c": 1.5}
+    target = _synthetic(scene, truth, 0.2)
+    problem = Problem(scene, {"erosion.k": 0.04, "erosion.tau_c": 0.75}, [target])
+    result = solve.fit(problem, "levenberg_marquardt", max_steps=30)
+    assert _rel_err(result.values, truth) < 0.01, result.values
+    assert result.iterations <= 30 and result.converged, result.reason
+    assert result.history[-1] < 1e-6 * result.history[0]
+    assert set(result.standard_errors) == set(truth)
+
+
+def test_arrhenius_A_and_B_recovered_from_two_temperatures():
+    """A and B from corroded shapes at 300 K and 360 K, started from twice A and half B: within 2%
+    in at most 30 iterations."""
+    truth = {"acid.A": 60.0, "acid.B": 2000.0}
+    problems = []
+    for temperature in (300.0, 360.0):
+        scene = scenes.parse(scenes.bath(temperature))
+        target = _synthetic(scene, truth, 0.4)
+        problems.append(Problem(scene, {"acid.A": 120.0, "acid.B": 1000.0}, [target]))
+    result = solve.fit(Joint(problems), "levenberg_marquardt", max_steps=30)
+    assert _rel_err(result.values, truth) < 0.02, result.values
+    assert result.iterations <= 30 and result.converged, result.reason
+
+
+def test_settling_radius_recovered_from_a_deposited_bed():
+    """The particle radius from the bed deposited after 1.5 s, started from half of it: within 2%
+    in at most 30 iterations (the alias settling.radius)."""
+    scene = _tank()
+    truth = {"sediment.radius": 1.0e-4}
+    target = _synthetic(scene, truth, 1.5)
+    grown = float(np.max(np.asarray(scene.state.bodies.phi[0]) - target.data))
+    assert grown > 0.5 * float(scene.state.bodies.spacing[0, 0])  # the bed grew by over half a cell
+    problem = Problem(scene, {"settling.radius": 0.5e-4}, [target])
+    result = solve.fit(problem, "levenberg_marquardt", max_steps=30)
+    assert _rel_err(result.values, truth) < 0.02, result.values
+    assert result.iterations <= 30
+
+
+CONSTANTS = {
+    "flume": (
+        _flume,
+        {"erosion.k": 0.02, "erosion.tau_c": 1.0, "erosion.K": 1.0, "erosion.m": 0.5, "erosion.a": 1.0},
+    ),
+    "tank": (
+        _tank,
+        {
+            "sediment.radius": 1e-4,
+            "sediment.particle_density": 2650.0,
+            "sediment.fluid_density": 1000.0,
+            "sediment.viscosity": 1e-3,
+            "sediment.c_max": 0.7,
+            "sediment.n": 5.0,
+        },
+    ),
+    "bath": (
+        functools.cache(lambda: scenes.parse(scenes.bath(330.0, heat=50.0))),
+        {
+            "acid.A": 60.0,
+            "acid.B": 2000.0,
+            "acid.molar_mass": 1.0,
+            "acid.etch": 0.2,
+            "acid.heat": 50.0,
+            "acid.heat_capacity": 1.0,
+        },
+    ),
+}
+
+
+def _all_losses(scene, free):
+    """theta -> the four losses (SDF band, occupancy, two-sided surface, silhouette) of the shape
+    after 20+ steps against a target a little off the start shape."""
+    phi0 = np.asarray(scene.state.bodies.phi[0])
+    h = float(np.min(np.asarray(scene.state.bodies.spacing[0])))
+    target = phi0 + 0.7 * h  # the start shape shrunk by 0.7 cells
+    lo = np.asarray(scene.state.bodies.world_points()[0]).reshape(-1, 2).min(0)
+    hi = np.asarray(scene.state.bodies.world_points()[0]).reshape(-1, 2).max(0)
+    camera = Camera.orthographic(None, lo, hi, (20, 20))
+    time = scene.dt * 20 if scene.config.sediment is None else scene.dt * 30
+    mask = np.asarray(losses.silhouette(_with_phi(scene.state.bodies, jnp.asarray(target)), 0, camera, h))
+    problems = [
+        Problem(scene, free, [Target(time, 0, "sdf", target)], residual=r)
+        for r in ("sdf", "occupancy", "surface")
+    ] + [Problem(scene, free, [Target(time, 0, "silhouette", mask, camera)])]
+
+    def f(theta):
+        bodies = problems[0].simulate(theta)  # one rollout for the four losses
+        return jnp.stack([0.5 * jnp.sum(p.residuals_of(bodies, theta) ** 2) for p in problems])
+
+    return problems[0], f
+
+
+def _with_phi(bodies, phi):
+    return eqx.tree_at(lambda b: b.phi, bodies, bodies.phi.at[0].set(phi))
+
+
+@pytest.mark.parametrize("case", sorted(CONSTANTS))
+def test_every_constant_gradient_matches_central_differences(case):
+    """For every fit-able constant of the law (erosion, settling, acid): the gradient of each loss
+    through 20 or more coupled steps matches float64 central differences to a relative 1e-4, and
+    forward mode (jacfwd) matches reverse mode (jacrev)."""
+    make, free = CONSTANTS[case]
+    problem, f = _all_losses(make(), free)
+    theta = jnp.asarray(problem.theta0())
+    fj = jax.jit(f)
+    rev = np.asarray(jax.jit(jax.jacrev(f))(theta))
+    fwd = np.asarray(jax.jit(jax.jacfwd(f))(theta))
+    eps = 1e-5
+    for i, name in enumerate(problem.parameters.names):
+        e = np.zeros(theta.shape[0])
+        e[i] = eps
+        fd = (np.asarray(fj(theta + e)) - np.asarray(fj(theta - e))) / (2 * eps)
+        for j, loss in enumerate(("sdf", "occupancy", "surface", "silhouette")):
+            scale = max(abs(fd[j]), 1e-8 * abs(float(fj(theta)[j])), 1e-12)
+            assert abs(rev[j, i] - fd[j]) <= 1e-4 * scale, (name, loss, rev[j, i], fd[j])
+            assert abs(fwd[j, i] - rev[j, i]) <= 1e-6 * max(abs(rev[j, i]), 1e-12), (name, loss)
+        assert np.any(np.abs(fd) > 0), name  # the constant matters to at least one loss
+
+
+def test_tau_c_map_directional_derivative_and_long_rollout_stays_finite():
+    """The whole tau_c map (with the smoothed kink, as for fitting): the reverse-mode gradient
+    along a random direction matches central differences (1e-4) and forward mode; and a gradient
+    through 500 steps stays finite."""
+    scene = scenes.parse(scenes.flume(steps=20), erosion={"smooth": 0.2})
+    shape = tuple(np.asarray(scene.state.bodies.phi[0]).shape)
+    free = {"erosion.tau_c_map": np.full(shape, 1.0), "erosion.k": 0.02}
+    problem, f = _all_losses(scene, free)
+    theta = jnp.asarray(problem.theta0())
+    v = np.random.default_rng(0).normal(size=theta.shape)
+    v = jnp.asarray(v / np.linalg.norm(v))
+    loss = lambda t: f(t)[0] + f(t)[3]  # noqa: E731  (the SDF and the silhouette losses)
+    fj = jax.jit(loss)
+    g = jax.jit(jax.grad(loss))(theta)
+    eps = 1e-5
+    fd = (float(fj(theta + eps * v)) - float(fj(theta - eps * v))) / (2 * eps)
+    assert abs(float(g @ v) - fd) <= 1e-4 * abs(fd), (float(g @ v), fd)
+    assert abs(float(jax.jvp(fj, (theta,), (v,))[1]) - fd) <= 1e-4 * abs(fd)
+    long = scenes.parse(scenes.flume(steps=500, dt=0.002))
+    shrunk = np.asarray(long.state.bodies.phi[0]) + 0.01
+    p = Problem(long, ["erosion.k", "erosion.tau_c"], [Target(1.0, 0, "sdf", shrunk)])
+    grad = np.asarray(jax.jit(jax.grad(p.loss))(jnp.asarray(p.theta0())))
+    assert np.all(np.isfinite(grad)) and np.any(grad != 0)
+
+
+def _block_camera(pixels=(36, 48)):
+    """A 2D camera over the flume's block (0.24 m x 0.18 m around it), 5 mm pixels."""
+    return Camera.orthographic(None, (0.28, 0.01), (0.52, 0.19), pixels)
+
+
+def test_art_direction_reaches_the_target_silhouette():
+    """Fit the critical shear-stress map (one value per body cell, L-BFGS, reverse mode) so that the
+    block's silhouette matches a target made with a map that protects its top-left: the silhouette
+    IoU goes from 0.8 or less to 0.95 or more."""
+    scene = scenes.parse(scenes.flume(steps=40, k=0.025, tau_c=0.5), erosion={"smooth": 0.5})
+    shape = tuple(np.asarray(scene.state.bodies.phi[0]).shape)
+    x = np.asarray(scene.state.bodies.local_points()[0])
+    wanted = np.where((x[..., 0] < 0.0) & (x[..., 1] > 0.0), 30.0, 0.5)
+    camera = _block_camera()
+    target = _synthetic(scene, {"erosion.tau_c_map": wanted}, 0.4, "silhouette", camera)
+    # silhouettes half a body cell soft, so that the soft masks stay close to the binary target
+    problem = Problem(scene, {"erosion.tau_c_map": np.full(shape, 0.5)}, [target], width=0.5)
+    start = problem.iou(problem.theta0())[0]
+    assert start <= 0.8
+    result = solve.fit(problem, "lbfgs", max_steps=60)
+    assert result.iou[0] >= 0.95, (start, result.iou, result.soft_iou, result.reason)
+
+
+def test_stops_and_errors():
+    """Unknown names list what the scene has; a constant that cannot change the loss stops with a
+    reason; a NaN in the loss names the parameter values."""
+    scene = _flume()
+    target = Target(0.2, 0, "sdf", np.asarray(scene.state.bodies.phi[0]) + 0.01)
+    with pytest.raises(ValueError, match=r"no such constant.*it has: erosion\.k, erosion\.K"):
+        Problem(scene, ["erosion.kk"], [target])
+    with pytest.raises(ValueError, match="log transform needs a positive start"):
+        Problem(scene, {"erosion.k": -1.0}, [target])
+    # no smoke or heat in the flume: buoyancy cannot change the shape
+    flat = Problem(scene, {"fluid.buoyancy_density": {"start": 0.0, "transform": "linear"}}, [target])
+    result = solve.fit(flat, "levenberg_marquardt", max_steps=10)
+    assert not result.converged and "cannot improve" in result.reason
+    # an absurd erosion constant sends the level set to infinity
+    blowup = Problem(scene, {"erosion.k": {"start": 1e300, "transform": "linear"}}, [target])
+    with pytest.raises(solve.FitError, match=r"NaN or infinite at erosion\.k = 1e\+300"):
+        solve.fit(blowup, max_steps=3)
+
+
+def test_fit_command_writes_the_fitted_scene_report_and_pictures(tmp_path):
+    """``jaxerode fit`` on a scene file and an .npy target: progress per iteration, a fitted scene
+    file that parses and holds the recovered constant (1%), the JSON report and the pictures; a
+    free name the scene lacks is a one-line error listing the names it has (status 2)."""
+    from fitting import report
+    from jaxerode import cli
+    from jaxerode import scene as sc
+
+    raw = scenes.flume(steps=20)
+    path = tmp_path / "flume.toml"
+    path.write_text(report.dumps_toml(raw))
+    scene = sc.load_scene(str(path))
+    target = _synthetic(scene, {"erosion.k": 0.02}, 0.2)
+    np.save(tmp_path / "target.npy", target.data)
+    out = tmp_path / "out"
+    args = ["fit", str(path), "--target", f"{tmp_path / 'target.npy'}@0.2", "--free", "erosion.k"]
+    status = cli.main(args + ["--start", "erosion.k=0.01", "--out", str(out), "--max-steps", "20"])
+    assert status == 0
+    fitted = sc.load_scene(str(out / "fitted.toml"))
+    assert float(fitted.params.erosion.k[0]) == pytest.approx(0.02, rel=0.01)
+    rep = __import__("json").loads((out / "report.json").read_text())
+    assert rep["values"]["erosion.k"] == pytest.approx(0.02, rel=0.01) and rep["iterations"] >= 1
+    for name in ("loss.png", "compare_0.png", "fitted_block.svg"):
+        assert (out / name).stat().st_size > 0
+    status = cli.main(
+        [
+            "fit",
+            str(path),
+            "--target",
+            str(tmp_path / "target.npy"),
+            "--free",
+            "erosion.kk",
+            "--out",
+            str(out),
+        ]
+    )
+    assert status == 2
