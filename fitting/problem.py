@@ -271,11 +271,6 @@ class Problem:
         return self.parameters.physical(theta)
 
 
-def jitted(problem: Problem):
-    """``(residuals, loss)`` of ``problem``, jitted once (theta -> vector, theta -> scalar)."""
-    return jax.jit(problem.residuals), jax.jit(problem.loss)
-
-
 class Joint:
     """Several problems (experiments: the same material under other conditions, e.g. two bath
     temperatures) fitted together: one ``theta`` for the free parameters they share, their

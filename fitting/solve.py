@@ -150,11 +150,6 @@ def standard_errors(problem, theta, residual, jac) -> dict:
     return {k: float(math.sqrt(max(cov_x[i, i], 0.0))) for i, k in enumerate(problem.parameters.names)}
 
 
-def state_y(state, y):
-    """The point the solver's ``f_info`` belongs to (its last accepted ``y``)."""
-    return y
-
-
 def _physical(problem: Problem, theta):
     return [f.to_physical(t) for f, t in zip(problem.parameters.items, problem.parameters._split(theta))]
 
@@ -265,7 +260,7 @@ def fit(
     if errors:
         # the Jacobian the solver linearised at its last accepted point (no new rollout)
         r, jac = eqx.filter_jit(lambda st: (st.f_info.residual, st.f_info.jac.as_matrix()))(state)
-        se = standard_errors(problem, np.asarray(state_y(state, y)), r, jac)
+        se = standard_errors(problem, np.asarray(y), r, jac)
     iou, soft = problem.iou(y), problem.iou(y, soft=True)
     return FitResult(
         values,

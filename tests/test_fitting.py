@@ -53,6 +53,7 @@ def test_erosion_k_and_tau_c_recovered():
     assert set(result.standard_errors) == set(truth)
 
 
+@pytest.mark.slow
 def test_arrhenius_A_and_B_recovered_from_two_temperatures():
     """A and B from corroded shapes at 300 K and 360 K, started from twice A and half B: within 2%
     in at most 30 iterations."""
@@ -138,7 +139,9 @@ def _with_phi(bodies, phi):
     return eqx.tree_at(lambda b: b.phi, bodies, bodies.phi.at[0].set(phi))
 
 
-@pytest.mark.parametrize("case", sorted(CONSTANTS))
+@pytest.mark.parametrize(
+    "case", ["flume", pytest.param("tank", marks=pytest.mark.slow), pytest.param("bath", marks=pytest.mark.slow)]
+)
 def test_every_constant_gradient_matches_central_differences(case):
     """For every fit-able constant of the law (erosion, settling, acid): the gradient of each loss
     through 20 or more coupled steps matches float64 central differences to a relative 1e-4, and
@@ -161,6 +164,7 @@ def test_every_constant_gradient_matches_central_differences(case):
         assert np.any(np.abs(fd) > 0), name  # the constant matters to at least one loss
 
 
+@pytest.mark.slow
 def test_tau_c_map_directional_derivative_and_long_rollout_stays_finite():
     """The whole tau_c map (with the smoothed kink, as for fitting): the reverse-mode gradient
     along a random direction matches central differences (1e-4) and forward mode; and a gradient
