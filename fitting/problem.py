@@ -66,7 +66,23 @@ def _chunk(steps: int) -> int:
     return best if best >= root // 2 else root
 
 
-class Problem:
+class _Objective:
+    """``loss = 0.5 |residuals|^2`` and its jitted form, shared by Problem and Joint."""
+
+    def loss(self, theta):
+        """``0.5 |residuals|^2`` (a scalar, for minimisers)."""
+        r = self.residuals(theta)
+        return 0.5 * jnp.sum(r * r)
+
+    @property
+    def jitted_loss(self):
+        """``loss``, jitted once per object."""
+        if not hasattr(self, "_jloss"):
+            self._jloss = jax.jit(self.loss)
+        return self._jloss
+
+
+class Problem(_Objective):
     """A fit: ``scene``, free parameters, ``targets`` (``fitting.targets.Target``), residual kinds.
 
     Args:
@@ -217,24 +233,12 @@ class Problem:
         parts += [p.reshape(-1) for p in self._regularisation(theta)]
         return jnp.concatenate(parts)
 
-    def loss(self, theta):
-        """``0.5 |residuals|^2`` (a scalar, for minimisers)."""
-        r = self.residuals(theta)
-        return 0.5 * jnp.sum(r * r)
-
     @property
     def jitted_simulate(self):
         """``simulate``, jitted once per problem."""
         if not hasattr(self, "_jsim"):
             self._jsim = jax.jit(self.simulate)
         return self._jsim
-
-    @property
-    def jitted_loss(self):
-        """``loss``, jitted once per problem."""
-        if not hasattr(self, "_jloss"):
-            self._jloss = jax.jit(self.loss)
-        return self._jloss
 
     def iou(self, theta, soft: bool = False) -> list[float]:
         """IoU of each target with the simulation at ``theta``, a report, not a loss: of the
@@ -271,7 +275,7 @@ class Problem:
         return self.parameters.physical(theta)
 
 
-class Joint:
+class Joint(_Objective):
     """Several problems (experiments: the same material under other conditions, e.g. two bath
     temperatures) fitted together: one ``theta`` for the free parameters they share, their
     residuals stacked. Every problem must name the same free parameters with the same transforms;
@@ -315,16 +319,6 @@ class Joint:
 
     def residuals(self, theta):
         return jnp.concatenate([p.residuals(self._local(p, theta)) for p in self.problems])
-
-    def loss(self, theta):
-        r = self.residuals(theta)
-        return 0.5 * jnp.sum(r * r)
-
-    @property
-    def jitted_loss(self):
-        if not hasattr(self, "_jloss"):
-            self._jloss = jax.jit(self.loss)
-        return self._jloss
 
     def iou(self, theta, soft: bool = False) -> list[float]:
         return [x for p in self.problems for x in p.iou(self._local(p, jnp.asarray(theta)), soft)]
