@@ -186,34 +186,6 @@ def gradient_cost(steps: int, repeats: int) -> dict:
     return out
 
 
-def flume3d(steps: int, n: int = 64, dt: float = 0.005) -> dict:
-    """A 3D flume like ``fitting.scenes.flume``: ``n^3`` fluid cells over a 1 m cube, inflow 1 m/s
-    along x, an eroding box of 24 x 20 x 24 body cells (1/64 m) on the floor."""
-    return {
-        "scene": {"name": "fit_flume3d", "description": "a block eroding in a 3D channel flow"},
-        "grid": {"shape": [n, n, n], "size": [1.0, 1.0, 1.0]},
-        "time": {"frames": 1, "frame_dt": dt * steps, "dt": dt},
-        "fluid": {"pressure_predictor": False},
-        "boundaries": {
-            "x_lower": {"kind": "inflow", "speed": 1.0},
-            "x_upper": "open",
-            "y_upper": {"kind": "wall", "slip": True},
-            "z_lower": {"kind": "wall", "slip": True},
-            "z_upper": {"kind": "wall", "slip": True},
-        },
-        "bodies": [
-            {
-                "name": "block",
-                "cells": [24, 20, 24],
-                "spacing": 1 / 64,
-                "position": [0.4, 0.1, 0.5],
-                "shape": {"type": "box", "half_size": [0.1, 0.07, 0.1]},
-                "erosion": {"k": 0.02, "tau_c": 1.5, "K": 1.0, "m": 0.5},
-            }
-        ],
-    }
-
-
 def memory_child(steps: int, chunk: int | None) -> dict:
     """In its own process: one reverse-mode gradient of the SDF loss through ``steps`` 3D steps."""
     jax = _x64()
@@ -226,7 +198,7 @@ def memory_child(steps: int, chunk: int | None) -> dict:
 
     dt = 0.005
     t0 = time.perf_counter()
-    scene = scenes.parse(flume3d(steps, dt=dt))
+    scene = scenes.parse(scenes.flume3d(steps, dt=dt))
     shrunk = np.asarray(scene.state.bodies.phi[0]) + 0.005
     problem = Problem(
         scene, ["erosion.k", "erosion.tau_c"], [Target(steps * dt, 0, "sdf", shrunk)], chunk=chunk

@@ -28,6 +28,11 @@ from . import losses
 from .free import Parameters, parameters
 
 RESIDUALS = ("sdf", "occupancy", "surface", "silhouette")
+# Reverse-mode intermediates of one step per fluid or body cell, in float64 (2.1 KB measured on
+# the 2D flume with jax.ad_checkpoint's saved residuals; 3D stencils hold more), and the size of a
+# chunk's intermediates above which the "auto" checkpoint also checkpoints every step.
+BYTES_PER_CELL_STEP = 3072
+AUTO_STEP_BYTES = 512 * 2**20
 
 
 def fixed_dt(scene: sc.Scene) -> float:
@@ -95,6 +100,9 @@ class Problem(_Objective):
         band: narrow band of the SDF residual, in body cells.
         width: smoothing width of occupancies and silhouettes, in body cells.
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``).
+        checkpoint: ``"chunk"``, ``"step"`` (see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
+            where a chunk's intermediates would pass ``AUTO_STEP_BYTES`` (about 3 KiB per fluid and
+            body cell and step, measured on the 2D flume in float64).
         dt: the step (s); default ``fixed_dt(scene)``.
         regularisers: penalties on free maps.
         samples: points per pixel ray of a 3D silhouette.
@@ -112,6 +120,7 @@ class Problem(_Objective):
         dt: float | None = None,
         regularisers=(),
         samples: int = 48,
+        checkpoint: str = "auto",
     ):
         if residual not in RESIDUALS:
             raise ValueError(f"residual must be one of {', '.join(RESIDUALS)}, got {residual!r}")
@@ -138,6 +147,9 @@ class Problem(_Objective):
         self.residual = residual
         self.band, self.width, self.samples = float(band), float(width), int(samples)
         self.chunk = chunk
+        if checkpoint not in ("auto", "chunk", "step"):
+            raise ValueError(f"checkpoint must be 'auto', 'chunk' or 'step', got {checkpoint!r}")
+        self.checkpoint = checkpoint
         names = self.parameters.names
         for r in regularisers:
             if r.name not in names:
@@ -178,10 +190,20 @@ class Problem(_Objective):
             if n > done:
                 seg = n - done
                 chunk = self.chunk or _chunk(seg)
-                state = je.rollout(state, params, self.scene.config, seg, chunk=min(chunk, seg))
+                chunk = min(chunk, seg)
+                state = je.rollout(
+                    state, params, self.scene.config, seg, chunk=chunk, checkpoint=self._mode(chunk)
+                )
                 done = n
             out.append(state.bodies)
         return tuple(out)
+
+    def _mode(self, chunk: int) -> str:
+        if self.checkpoint != "auto":
+            return self.checkpoint
+        itemsize = jnp.dtype(self._state0.pressure.dtype).itemsize
+        cells = int(np.prod(self.scene.config.grid.shape)) + int(np.prod(self._state0.bodies.phi.shape))
+        return "step" if chunk * cells * BYTES_PER_CELL_STEP * itemsize / 8 > AUTO_STEP_BYTES else "chunk"
 
     def _target_residual(self, i, bodies: solid.Bodies):
         t = self.targets[i]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax.ad_checkpoint import checkpoint_name
 
 from .boundary import Boundaries, boundary_face_mask, pad_cells, pad_face
 from .fluid.pcg import solve_spd
@@ -55,7 +54,7 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
     out, stats = solve_spd(
         apply, rhs, rtol=rtol, max_steps=max_steps, preconditioner=lambda r: r / diag, anorm=anorm
     )
-    return checkpoint_name(out, "linear_solve"), stats
+    return out, stats
 
 
 def diffuse_scalar(

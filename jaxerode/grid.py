@@ -16,6 +16,7 @@ Conventions (written once, used everywhere):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 
@@ -317,6 +318,13 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
     # velocity) into each of the 3^d shifted reads and recomputes it 3^d times (measured: 2.5x to
     # 5x slower at 64^3).
     xp, disp = jax.lax.optimization_barrier((xp, list(disp)))
+    return _checkpointed_sample(xp, disp, with_bounds)
+
+
+@functools.partial(jax.checkpoint, static_argnums=(2,))
+def _checkpointed_sample(xp, disp, with_bounds):
+    # Reverse mode keeps only ``xp`` and ``disp`` and recomputes the 3^d hat weights and the
+    # bounds: kept, they were most of a step's intermediates (1100 floats per cell at 32^3).
     disp = [jnp.clip(s, -1.0, 1.0) for s in disp]
     out = _hat_interpolate(xp, disp)
     if not with_bounds:

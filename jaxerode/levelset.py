@@ -156,10 +156,14 @@ def rk3(rate_fn, phi, dt):
     Written in increment form (``phi + dt (k1 + k2 + 4 k3) / 6``, the same scheme), so that where the
     rate is zero ``phi`` is returned bit for bit: a region that does not move does not drift.
     """
-    k1 = rate_fn(phi)
-    k2 = rate_fn(phi + dt * k1)
-    k3 = rate_fn(phi + 0.25 * dt * (k1 + k2))
-    return phi + dt / 6.0 * (k1 + k2 + 4.0 * k3)
+
+    def stages(phi, dt):
+        k1 = rate_fn(phi)
+        k2 = rate_fn(phi + dt * k1)
+        k3 = rate_fn(phi + 0.25 * dt * (k1 + k2))
+        return phi + dt / 6.0 * (k1 + k2 + 4.0 * k3)
+
+    return jax.checkpoint(stages)(phi, dt)
 
 
 def cfl_rate(spacing, speed=None, velocity=None, dtype=None):

@@ -626,33 +626,45 @@ def make_step(config: Config):
 
 
 def rollout(
-    state: State, params: Params, config: Config, n_steps: int, chunk: int | None = None, observe=None
+    state: State,
+    params: Params,
+    config: Config,
+    n_steps: int,
+    chunk: int | None = None,
+    observe=None,
+    checkpoint: str = "chunk",
 ):
     """Take ``n_steps`` steps with ``lax.scan``, checkpointed every ``chunk`` steps.
 
-    Reverse-mode memory grows with ``n_steps / chunk + chunk`` states instead of ``n_steps``: the
-    outer scan keeps one state per chunk and each chunk is recomputed during the backward pass
-    (``jax.checkpoint``), except for the results of its linear solves, which are kept (one field per
-    solve per step) so that no solve runs twice. Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree``
-    also returns the stacked observations after every step.
+    The outer scan keeps one state per chunk and the backward pass recomputes each chunk
+    (``jax.checkpoint``). With ``checkpoint="chunk"`` the recomputed chunk holds every intermediate
+    of its steps at once (fastest where a step's intermediates are small); with ``"step"`` each step
+    is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
+    intermediates of a single step (for large grids: a 64^3 step holds hundreds of MB). Works under
+    ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the stacked
+    observations after every step.
 
     Returns ``state`` or ``(state, observations)``.
     """
     if n_steps < 0:
         raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
+    if checkpoint not in ("chunk", "step"):
+        raise ValueError(f"rollout: checkpoint must be 'chunk' or 'step', got {checkpoint!r}")
     chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
     obs_fn = observe if observe is not None else (lambda s: None)
+    advance = functools.partial(step, config=config)
+    if checkpoint == "step":
+        advance = jax.checkpoint(advance)
 
     def one(s, _):
-        s = step(s, params, config)
+        s = advance(s, params)
         return s, obs_fn(s)
 
-    # Keep the linear solves' results through the checkpoint (one field per solve and step):
-    # the backward pass then recomputes only the cheap explicit parts of each chunk, not its solves.
-    policy = jax.checkpoint_policies.save_only_these_names("linear_solve")
-
+    # Nothing inside a chunk is saved: keeping the linear solves' results does not spare their
+    # recomputation (lineax's derivative rule reads the solution it computed itself), and at
+    # one field per solve and step it made memory grow with n_steps.
     def scan_steps(length):
-        return jax.checkpoint(lambda s: jax.lax.scan(one, s, None, length=length), policy=policy)
+        return jax.checkpoint(lambda s: jax.lax.scan(one, s, None, length=length))
 
     def blocks(s, count):
         return jax.lax.scan(lambda s, _: scan_steps(chunk)(s), s, None, length=count)

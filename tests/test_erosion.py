@@ -117,6 +117,18 @@ def test_gradients_wrt_erosion_constants():
         assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
         assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
 
+    # Checkpointing every step as well (the large-grid memory mode) recomputes more but must give
+    # the same gradient to roundoff.
+    def loss_step(theta):
+        k, tau_c, K, speed = theta
+        p = je.make_params(cfg, erosion={"k": k, "tau_c": tau_c, "K": K}, body_speed=speed[None])
+        out = je.rollout(state, p, cfg, 10, chunk=5, checkpoint="step")
+        return jnp.sum(weight * B.heaviside(out.bodies.phi[0], 2 * HB))
+
+    np.testing.assert_allclose(jax.jit(jax.grad(loss_step))(theta0), rev, rtol=1e-10)
+    with pytest.raises(ValueError, match="checkpoint must be 'chunk' or 'step'"):
+        je.rollout(state, cfg and je.make_params(cfg), cfg, 2, checkpoint="all")
+
 
 def test_erosion_config_checks():
     with pytest.raises(ValueError, match="ErosionConfig.shear"):

@@ -22,7 +22,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from jax.ad_checkpoint import checkpoint_name
 
 from ..boundary import Boundaries, boundary_face_mask, closed_box, is_closed, pad_cells, pad_pressure
 from ..grid import Grid, cell_gradient, cells_to_faces, divergence
@@ -170,8 +169,6 @@ def project(
         atol=jax.lax.stop_gradient(atol),
         anorm=jax.lax.stop_gradient(anorm),
     )
-    # Named, so that a checkpointed rollout can keep it instead of solving again on the way back.
-    dq = checkpoint_name(dq, "linear_solve")
     u = subtract_gradient(u_star, dq * fluid, grid, bcs, fractions, u_solid)
     return u, (q0 + dq) * fluid, stats
 

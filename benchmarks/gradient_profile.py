@@ -1,0 +1,208 @@
+#!/usr/bin/env python
+"""Where reverse mode's time and memory go: the cost of a gradient through a rollout and through
+one step, and the size of one step's reverse-mode intermediates (float64).
+
+Prints one JSON object per case on stdout; progress goes to stderr.
+
+Cases:
+
+* ``rollout``: the fitting flume (``fitting.scenes.flume``, a block eroding in a channel flow) at
+  ``scale`` times its 32x16 fluid and 24x20 body cells, ``--steps`` steps; the median time of the
+  compiled loss (``ms_forward``) and of its compiled ``jax.grad`` (``ms_grad``) with respect to
+  erosion k and tau_c, for each rollout ``checkpoint`` mode.
+* ``step``: the same for a single step (no scan), the gradient with respect to the state's fields
+  and the Params.
+* ``residuals``: the number and size of the intermediates that reverse mode keeps for one step
+  (``jax.ad_checkpoint``'s saved residuals), of the 2D flume and of a 3D flume at 32^3.
+
+Usage::
+
+    python benchmarks/gradient_profile.py            # all cases (about 6 minutes on 2 cores)
+    python benchmarks/gradient_profile.py --cases residuals
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import statistics
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+from common import load_avg, log, machine
+
+CASES = ("rollout", "step", "residuals")
+
+
+def _jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    return jax
+
+
+def _flume(scale: int, steps: int):
+    from fitting import scenes
+
+    dt = 0.002 / scale
+    raw = scenes.flume(steps=steps, dt=dt)
+    raw["grid"]["shape"] = [32 * scale, 16 * scale]
+    body = raw["bodies"][0]
+    body["cells"] = [24 * scale, 20 * scale]
+    body["spacing"] = 1 / (64 * scale)
+    return scenes.parse(raw), dt
+
+
+def _median_ms(fn, *args, repeats=5):
+    jax = _jax()
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return round(1e3 * statistics.median(times), 2)
+
+
+def rollout(scale: int, steps: int, checkpoint: str) -> dict:
+    jax = _jax()
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import jaxerode as je
+
+    scene, dt = _flume(scale, steps)
+    state = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(dt))
+    params, cfg = scene.params, scene.config
+    chunk = max(1, int(steps**0.5))
+
+    def loss(x):
+        p = eqx.tree_at(
+            lambda p: (p.erosion.k, p.erosion.tau_c),
+            params,
+            (params.erosion.k * x[0], params.erosion.tau_c * x[1]),
+        )
+        # (the default mode is not named, so that the script also runs on older commits)
+        kw = {} if checkpoint == "chunk" else {"checkpoint": checkpoint}
+        out = je.rollout(state, p, cfg, steps, chunk=chunk, **kw)
+        return jnp.sum(out.bodies.phi**2)
+
+    x = jnp.ones(2)
+    fwd = _median_ms(jax.jit(loss), x)
+    grad = _median_ms(jax.jit(jax.grad(loss)), x)
+    return {
+        "scale": scale,
+        "grid": list(cfg.grid.shape),
+        "steps": steps,
+        "chunk": chunk,
+        "checkpoint": checkpoint,
+        "ms_forward": fwd,
+        "ms_grad": grad,
+        "grad_over_forward": round(grad / fwd, 2),
+    }
+
+
+def _one_step(scene, dt):
+    jax = _jax()
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from jaxerode import world
+
+    step = functools.partial(world.step, config=scene.config)
+    state = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(dt))
+    state = jax.jit(step)(state, scene.params)  # a state with a flow in it
+    fields, rest = eqx.partition(state, eqx.is_inexact_array)
+
+    def loss(fields, params):
+        out = step(eqx.combine(fields, rest), params)
+        return jnp.sum(out.bodies.phi**2) + sum(jnp.sum(c**2) for c in out.u)
+
+    return loss, fields, scene.params
+
+
+def step_cost(scale: int) -> dict:
+    jax = _jax()
+    scene, dt = _flume(scale, 1)
+    loss, fields, params = _one_step(scene, dt)
+    fwd = _median_ms(jax.jit(loss), fields, params, repeats=10)
+    grad = _median_ms(jax.jit(jax.grad(loss, argnums=(0, 1))), fields, params, repeats=10)
+    return {
+        "scale": scale,
+        "grid": list(scene.config.grid.shape),
+        "ms_forward": fwd,
+        "ms_grad": grad,
+        "grad_over_forward": round(grad / fwd, 2),
+    }
+
+
+def residuals(ndim: int) -> dict:
+    _jax()
+    import numpy as np
+
+    # the list behind the public jax.ad_checkpoint.print_saved_residuals
+    from jax._src.ad_checkpoint import saved_residuals
+
+    if ndim == 2:
+        scene, dt = _flume(1, 1)
+    else:
+        from fitting import scenes
+
+        dt = 0.005
+        scene = scenes.parse(scenes.flume3d(1, n=32, dt=dt))
+    loss, fields, params = _one_step(scene, dt)
+    res = saved_residuals(loss, fields, params)
+    total = sum(int(np.prod(a.shape)) * a.dtype.itemsize for a, _ in res)
+    cells = int(np.prod(scene.config.grid.shape)) + int(np.prod(scene.state.bodies.phi.shape))
+    return {
+        "ndim": ndim,
+        "grid": list(scene.config.grid.shape),
+        "body_cells": list(scene.state.bodies.phi.shape[1:]),
+        "count": len(res),
+        "mb": round(total / 2**20, 1),
+        "bytes_per_cell": round(total / cells),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {', '.join(CASES)}")
+    ap.add_argument("--steps", type=int, default=49, help="rollout steps of the rollout case")
+    ap.add_argument("--scales", default="1,4", help="flume sizes (multiples of 32x16)")
+    ap.add_argument("--modes", default="chunk,step", help="rollout checkpoint modes")
+    args = ap.parse_args(argv)
+    info = machine()
+    scales = [int(s) for s in args.scales.split(",")]
+    jobs = []
+    for case in args.cases.split(","):
+        if case == "rollout":
+            jobs += [
+                (case, functools.partial(rollout, s, args.steps, c))
+                for s in scales
+                for c in args.modes.split(",")
+            ]
+        elif case == "step":
+            jobs += [(case, functools.partial(step_cost, s)) for s in scales]
+        elif case == "residuals":
+            jobs += [(case, functools.partial(residuals, d)) for d in (2, 3)]
+        else:
+            ap.error(f"unknown case {case!r}; cases: {', '.join(CASES)}")
+    for case, job in jobs:
+        log(f"[gradient profile] {case} ...")
+        row = {"case": case, "load_avg_1min_before": load_avg()}
+        t0 = time.perf_counter()
+        row.update(job())
+        row["case_wall_s"] = round(time.perf_counter() - t0, 1)
+        row["machine"] = info
+        print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
