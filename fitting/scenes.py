@@ -40,29 +40,15 @@ def flume(steps: int = 20, k: float = 0.02, tau_c: float = 1.5, dt: float = 0.01
 def flume3d(steps: int, n: int = 64, dt: float = 0.005) -> dict:
     """3D: the flume of ``flume`` in a 1 m cube of ``n^3`` fluid cells (inflow 1 m/s along x), with
     an eroding box of 24 x 20 x 24 body cells (1/64 m) on the floor. The benchmarks' large case."""
-    return {
-        "scene": {"name": "fit_flume3d", "description": "a block eroding in a 3D channel flow"},
-        "grid": {"shape": [n, n, n], "size": [1.0, 1.0, 1.0]},
-        "time": {"frames": 1, "frame_dt": dt * steps, "dt": dt},
-        "fluid": {"pressure_predictor": False},
-        "boundaries": {
-            "x_lower": {"kind": "inflow", "speed": 1.0},
-            "x_upper": "open",
-            "y_upper": {"kind": "wall", "slip": True},
-            "z_lower": {"kind": "wall", "slip": True},
-            "z_upper": {"kind": "wall", "slip": True},
-        },
-        "bodies": [
-            {
-                "name": "block",
-                "cells": [24, 20, 24],
-                "spacing": 1 / 64,
-                "position": [0.4, 0.1, 0.5],
-                "shape": {"type": "box", "half_size": [0.1, 0.07, 0.1]},
-                "erosion": {"k": 0.02, "tau_c": 1.5, "K": 1.0, "m": 0.5},
-            }
-        ],
-    }
+    raw = flume(steps=steps, dt=dt)
+    raw["scene"] = {"name": "fit_flume3d", "description": "a block eroding in a 3D channel flow"}
+    raw["grid"] = {"shape": [n, n, n], "size": [1.0, 1.0, 1.0]}
+    for side in ("z_lower", "z_upper"):
+        raw["boundaries"][side] = {"kind": "wall", "slip": True}
+    body = raw["bodies"][0]
+    body.update(cells=[24, 20, 24], position=[0.4, 0.1, 0.5])
+    body["shape"] = {"type": "box", "half_size": [0.1, 0.07, 0.1]}
+    return raw
 
 
 def bath(temperature: float = 330.0, steps: int = 20, A: float = 60.0, B: float = 2000.0, heat=None) -> dict:
