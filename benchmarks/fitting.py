@@ -193,7 +193,7 @@ def memory_child(steps: int, chunk: int | None) -> dict:
     import numpy as np
 
     from fitting import scenes
-    from fitting.problem import Problem
+    from fitting.problem import Problem, _chunk
     from fitting.targets import Target
 
     dt = 0.005
@@ -216,7 +216,8 @@ def memory_child(steps: int, chunk: int | None) -> dict:
         "dt": dt,
         "grid": [64, 64, 64],
         "body_cells": [24, 20, 24],
-        "chunk": chunk or max(1, int(steps**0.5)),
+        "chunk": chunk or _chunk(steps),
+        "checkpoint": problem._mode(chunk or _chunk(steps)),
         "dtype": str(theta.dtype),
         "rss_before_grad_mb": round(before, 1),
         "peak_rss_mb": round(peak_rss_mb(), 1),

@@ -17,7 +17,7 @@ Cases:
 
 Usage::
 
-    python benchmarks/gradient_profile.py            # all cases (about 6 minutes on 2 cores)
+    python benchmarks/gradient_profile.py            # all cases (about 5 minutes on 2 cores)
     python benchmarks/gradient_profile.py --cases residuals
 """
 

@@ -28,9 +28,10 @@ from . import losses
 from .free import Parameters, parameters
 
 RESIDUALS = ("sdf", "occupancy", "surface", "silhouette")
-# Reverse-mode intermediates of one step per fluid or body cell, in float64 (2.1 KB measured on
-# the 2D flume with jax.ad_checkpoint's saved residuals; 3D stencils hold more), and the size of a
-# chunk's intermediates above which the "auto" checkpoint also checkpoints every step.
+# Reverse-mode intermediates of one step per fluid or body cell, in float64 (a bound on what
+# benchmarks/gradient_profile.py measured: 1.2 KB on the 2D flume, 2.5 KB on the 3D one at 32^3),
+# and the size of a chunk's intermediates above which the "auto" checkpoint also checkpoints
+# every step.
 BYTES_PER_CELL_STEP = 3072
 AUTO_STEP_BYTES = 512 * 2**20
 
@@ -101,8 +102,8 @@ class Problem(_Objective):
         width: smoothing width of occupancies and silhouettes, in body cells.
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``).
         checkpoint: ``"chunk"``, ``"step"`` (see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
-            where a chunk's intermediates would pass ``AUTO_STEP_BYTES`` (about 3 KiB per fluid and
-            body cell and step, measured on the 2D flume in float64).
+            where a chunk's intermediates would pass ``AUTO_STEP_BYTES`` (at an estimated 3 KiB per
+            fluid and body cell and step in float64).
         dt: the step (s); default ``fixed_dt(scene)``.
         regularisers: penalties on free maps.
         samples: points per pixel ray of a 3D silhouette.

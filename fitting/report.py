@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 
 import numpy as np
 import skimage.draw
@@ -15,23 +14,10 @@ import skimage.io
 
 from jaxerode import meshes, simulate
 from jaxerode import scene as sc
+from jaxerode.files import atomic_write
 
 # ---------------------------------------------------------------------------------------------
-# Atomic files.
-
-
-def _atomic(path: str, write) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+# Atomic files (``jaxerode.files.atomic_write``).
 
 
 def write_json(path: str, data: dict) -> None:
@@ -42,7 +28,7 @@ def write_json(path: str, data: dict) -> None:
             json.dump(data, f, indent=2)
             f.write("\n")
 
-    _atomic(path, w)
+    atomic_write(path, w, make_dirs=True)
 
 
 def write_text(path: str, text: str) -> None:
@@ -52,12 +38,12 @@ def write_text(path: str, text: str) -> None:
         with open(tmp, "w") as f:
             f.write(text)
 
-    _atomic(path, w)
+    atomic_write(path, w, make_dirs=True)
 
 
 def write_png(path: str, image: np.ndarray) -> None:
     """An 8-bit RGB (or grey) image at ``path``, atomically."""
-    _atomic(path, lambda tmp: skimage.io.imsave(tmp, image, check_contrast=False))
+    atomic_write(path, lambda tmp: skimage.io.imsave(tmp, image, check_contrast=False), make_dirs=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -149,7 +135,9 @@ def fitted_scene(raw: dict, scene: sc.Scene, values: dict, out_dir: str, stem: s
                         arr >= 0.5 * sc.PROTECTED_TAU_C, 0.0, arr
                     )  # protect regions stay in the scene
                     file = f"{stem}.{info.name}.tau_c.npy"
-                    _atomic(os.path.join(out_dir, file), lambda tmp, a=arr: _save_npy(tmp, a))
+                    atomic_write(
+                        os.path.join(out_dir, file), lambda tmp, a=arr: _save_npy(tmp, a), make_dirs=True
+                    )
                     table["tau_c"] = {"file": file}
                 else:
                     table[const] = float(value)

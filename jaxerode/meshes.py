@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import tempfile
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -23,6 +22,7 @@ import scipy.ndimage
 import skimage.measure
 import trimesh
 
+from .files import atomic_write
 from .grid import Grid
 
 MESH_FORMATS = (".obj", ".stl", ".ply", ".glb")
@@ -37,8 +37,6 @@ _MIN_BAND = 1.8
 _CHUNK = 1 << 16
 # The permissions a new file gets (mkstemp's are owner-only); read once, as os.umask can only be
 # read by setting it.
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,24 +82,6 @@ def load_mesh(path) -> trimesh.Trimesh:
     return mesh
 
 
-def _atomic_write(path: str, write) -> None:
-    """Write through ``write(tmp_path)`` to a temporary file beside ``path``, then rename over it,
-    so that a reader never sees half a file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise ValueError(f"cannot write {path!r}: folder {folder!r} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def export_mesh(mesh: trimesh.Trimesh, path) -> None:
     """Write ``mesh`` to ``path`` as OBJ, PLY, STL or GLB, by its extension, atomically.
 
@@ -109,7 +89,7 @@ def export_mesh(mesh: trimesh.Trimesh, path) -> None:
     """
     path = os.fspath(path)
     ext = _extension(path, "export_mesh")
-    _atomic_write(path, lambda tmp: mesh.export(tmp, file_type=ext[1:]))
+    atomic_write(path, lambda tmp: mesh.export(tmp, file_type=ext[1:]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -700,7 +680,7 @@ def write_svg(
         ET.SubElement(group, "path", d=" ".join(d))
     tree = ET.ElementTree(svg)
     path = os.fspath(path)
-    _atomic_write(path, lambda tmp: tree.write(tmp, encoding="utf-8", xml_declaration=True))
+    atomic_write(path, lambda tmp: tree.write(tmp, encoding="utf-8", xml_declaration=True))
 
 
 def draw_contours(image, curves, bounds, color=(255, 255, 255)) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import bodies as solid
 from . import levelset, world
+from .files import atomic_write
 from .frame import Frame
 from .grid import Grid
 from .phenomena import acid as acid_law
@@ -241,26 +242,12 @@ def _advance(state, params, n, limit, config):
 # Files.
 
 
-def _atomic(path: str, write) -> None:
-    """Call ``write(tmp_path)`` then move the result onto ``path``: a reader (or a resumed run after
-    a crash) sees the old file or the new one, never half of one."""
-    d, base = os.path.split(path)
-    ext = os.path.splitext(base)[1]
-    tmp = os.path.join(d, f".{base}.tmp{os.getpid()}{ext}")  # same suffix: writers pick the format by it
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def _save_npz(path: str, arrays: dict, compress: bool) -> None:
     def write(tmp):
         with open(tmp, "wb") as f:
             (np.savez_compressed if compress else np.savez)(f, **arrays)
 
-    _atomic(path, write)
+    atomic_write(path, write)
 
 
 def _save_json(path: str, data: dict) -> None:
@@ -269,7 +256,7 @@ def _save_json(path: str, data: dict) -> None:
             json.dump(data, f, indent=1)
             f.write("\n")
 
-    _atomic(path, write)
+    atomic_write(path, write)
 
 
 def _leaf_name(path) -> str:
@@ -601,7 +588,7 @@ def preview_image(host: world.State, scene: Scene) -> np.ndarray:
 def _save_png(path: str, img: np.ndarray) -> None:
     import skimage.io  # only the outer loop needs it
 
-    _atomic(path, lambda tmp: skimage.io.imsave(tmp, img, check_contrast=False))
+    atomic_write(path, lambda tmp: skimage.io.imsave(tmp, img, check_contrast=False))
 
 
 # ---------------------------------------------------------------------------------------------

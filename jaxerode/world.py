@@ -640,7 +640,7 @@ def rollout(
     (``jax.checkpoint``). With ``checkpoint="chunk"`` the recomputed chunk holds every intermediate
     of its steps at once (fastest where a step's intermediates are small); with ``"step"`` each step
     is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
-    intermediates of a single step (for large grids: a 64^3 step holds hundreds of MB). Works under
+    intermediates of a single step (for large grids: a 3D step at 32^3 holds 107 MB). Works under
     ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the stacked
     observations after every step.
 

@@ -127,7 +127,7 @@ def test_gradients_wrt_erosion_constants():
 
     np.testing.assert_allclose(jax.jit(jax.grad(loss_step))(theta0), rev, rtol=1e-10)
     with pytest.raises(ValueError, match="checkpoint must be 'chunk' or 'step'"):
-        je.rollout(state, cfg and je.make_params(cfg), cfg, 2, checkpoint="all")
+        je.rollout(state, je.make_params(cfg), cfg, 2, checkpoint="all")
 
 
 def test_erosion_config_checks():

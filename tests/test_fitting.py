@@ -140,7 +140,8 @@ def _with_phi(bodies, phi):
 
 
 @pytest.mark.parametrize(
-    "case", ["flume", pytest.param("tank", marks=pytest.mark.slow), pytest.param("bath", marks=pytest.mark.slow)]
+    "case",
+    ["flume", pytest.param("tank", marks=pytest.mark.slow), pytest.param("bath", marks=pytest.mark.slow)],
 )
 def test_every_constant_gradient_matches_central_differences(case):
     """For every fit-able constant of the law (erosion, settling, acid): the gradient of each loss
@@ -222,6 +223,13 @@ def test_stops_and_errors():
         Problem(scene, ["erosion.kk"], [target])
     with pytest.raises(ValueError, match="log transform needs a positive start"):
         Problem(scene, {"erosion.k": -1.0}, [target])
+    with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk' or 'step', got 'all'"):
+        Problem(scene, ["erosion.k"], [target], checkpoint="all")
+    # the small flume keeps a chunk's intermediates; a 3D flume at 64^3 checkpoints every step
+    assert Problem(scene, ["erosion.k"], [target])._mode(5) == "chunk"
+    big = scenes.parse(scenes.flume3d(1000))
+    big_target = Target(big.dt, 0, "sdf", np.asarray(big.state.bodies.phi[0]))
+    assert Problem(big, ["erosion.k"], [big_target])._mode(25) == "step"
     # no smoke or heat in the flume: buoyancy cannot change the shape
     flat = Problem(scene, {"fluid.buoyancy_density": {"start": 0.0, "transform": "linear"}}, [target])
     result = solve.fit(flat, "levenberg_marquardt", max_steps=10)
