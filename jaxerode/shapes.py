@@ -21,6 +21,7 @@ import functools
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 from .frame import rotation_matrix
 
@@ -194,11 +195,20 @@ class Obstacle:
     def ndim(self) -> int:
         return len(self.centre)
 
+    @property
+    def moving(self) -> bool:
+        """Whether the obstacle moves (a still one's fields do not depend on time)."""
+        return any(v != 0 for v in self.velocity) or any(w != 0 for w in np.ravel(self.angular_velocity))
+
     def signed_distance(self, x, t):
         """Signed distance at world points ``x`` (shape ``(..., ndim)``) at time ``t``."""
-        c = jnp.asarray(self.centre, x.dtype) + t * jnp.asarray(self.velocity, x.dtype)
-        rot = rotation_matrix(t * jnp.asarray(self.angular_velocity, x.dtype), self.ndim).astype(x.dtype)
-        local = (x - c) @ rot  # rows times R == R^T (x - c): into the body frame
+        if self.moving:
+            c = jnp.asarray(self.centre, x.dtype) + t * jnp.asarray(self.velocity, x.dtype)
+            rot = rotation_matrix(t * jnp.asarray(self.angular_velocity, x.dtype), self.ndim)
+            local = (x - c) @ rot.astype(x.dtype)  # rows times R == R^T (x - c): into the body frame
+        else:
+            # Free of t, so XLA hoists a still obstacle's fields out of a rollout's loop.
+            local = x - jnp.asarray(self.centre, x.dtype)
         zero = jnp.zeros(self.ndim, x.dtype)
         if self.shape == "sphere":
             return sphere(local, zero, self.size[0])
@@ -208,6 +218,8 @@ class Obstacle:
 
     def velocity_at(self, x, t):
         """Rigid velocity ``v0 + omega x d`` (equation 6) at world points ``x`` at time ``t``."""
+        if not self.moving:
+            return jnp.zeros(x.shape, x.dtype)
         c = jnp.asarray(self.centre, x.dtype) + t * jnp.asarray(self.velocity, x.dtype)
         d = x - c
         v = jnp.broadcast_to(jnp.asarray(self.velocity, x.dtype), x.shape)

@@ -283,6 +283,23 @@ def test_shapes_rotation_matrix_is_the_frames_and_obstacles_rotate_with_it():
     np.testing.assert_allclose(ob2.signed_distance(jnp.array([[2.0, 0.0]]), 1.0), [0.5], atol=1e-12)
 
 
+
+def test_still_obstacles_do_not_depend_on_time_and_match_a_full_turn():
+    """A still obstacle takes the time-free path (so a rollout can hoist its fields); it must agree
+    with the general path, here a box that has turned a whole revolution about z at t = 1."""
+    still = shapes.Obstacle("box", (0.2, -0.1, 0.3), (0.5, 0.3, 0.2))
+    turned = shapes.Obstacle("box", (0.2, -0.1, 0.3), (0.5, 0.3, 0.2), angular_velocity=(0.0, 0.0, 2 * np.pi))
+    assert not still.moving and turned.moving
+    x = jax.random.uniform(jax.random.PRNGKey(3), (50, 3), minval=-1.0, maxval=1.0)
+    d0 = still.signed_distance(x, 0.0)
+    np.testing.assert_array_equal(still.signed_distance(x, 7.5), d0)
+    np.testing.assert_allclose(turned.signed_distance(x, 1.0), d0, atol=1e-12)
+    np.testing.assert_allclose(d0, shapes.box(x - jnp.array([0.2, -0.1, 0.3]), jnp.zeros(3), (0.5, 0.3, 0.2)))
+    np.testing.assert_array_equal(still.velocity_at(x, 2.0), np.zeros((50, 3)))
+    # nothing the jaxpr computes reads t
+    jaxpr = jax.make_jaxpr(lambda t: still.signed_distance(x, t))(1.0).jaxpr
+    assert not any(jaxpr.invars[0] in e.invars for e in jaxpr.eqns)
+
 # ---------------------------------------------------------------------------------------------
 # Density fields.
 

@@ -20,6 +20,8 @@ neighbours from one padded copy of its argument.
 
 from __future__ import annotations
 
+import itertools
+
 import jax.numpy as jnp
 from jax import lax
 
@@ -112,10 +114,12 @@ def stencil_operator(grid: Grid, weights, dirichlet=None):
 
 def restrict(r: jnp.ndarray) -> jnp.ndarray:
     """Mean of each block of 2^d cells."""
-    shape = []
-    for n in r.shape:
-        shape += [n // 2, 2]
-    return r.reshape(shape).mean(axis=tuple(range(1, 2 * r.ndim, 2)))
+    # A sum of 2^d strided slices, not a reshaped mean: XLA's CPU reduction over the interleaved
+    # block axes took half of a 128^2 V-cycle's time.
+    total = 0
+    for offs in itertools.product((0, 1), repeat=r.ndim):
+        total = total + r[tuple(slice(o, None, 2) for o in offs)]
+    return total * (0.5**r.ndim)
 
 
 def prolong(e: jnp.ndarray) -> jnp.ndarray:
