@@ -283,7 +283,6 @@ def test_shapes_rotation_matrix_is_the_frames_and_obstacles_rotate_with_it():
     np.testing.assert_allclose(ob2.signed_distance(jnp.array([[2.0, 0.0]]), 1.0), [0.5], atol=1e-12)
 
 
-
 def test_still_obstacles_do_not_depend_on_time_and_match_a_full_turn():
     """A still obstacle takes the time-free path (so a rollout can hoist its fields); it must agree
     with the general path, here a box that has turned a whole revolution about z at t = 1."""
@@ -299,6 +298,7 @@ def test_still_obstacles_do_not_depend_on_time_and_match_a_full_turn():
     # nothing the jaxpr computes reads t
     jaxpr = jax.make_jaxpr(lambda t: still.signed_distance(x, t))(1.0).jaxpr
     assert not any(jaxpr.invars[0] in e.invars for e in jaxpr.eqns)
+
 
 # ---------------------------------------------------------------------------------------------
 # Density fields.
