@@ -347,30 +347,63 @@ def _checkpointed_sample(xp, disp, with_bounds):
     return out, lo, hi
 
 
-def _hat_weights(disp, slope_axis=None):
-    """Weights of the 3^d shifted copies for displacements ``disp``: products of one hat per axis,
-    or, with ``slope_axis``, the same product with that axis's hat replaced by its slope."""
-    hats = [(jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0)) for s in disp]
-    if slope_axis is not None:
-        s = disp[slope_axis]
-        one, zero = jnp.ones_like(s), jnp.zeros_like(s)
-        hats[slope_axis] = (jnp.where(s < 0, -one, zero), -jnp.sign(s), jnp.where(s > 0, one, zero))
+def _hats(s):
+    """The hat weights of the offsets -1, 0, 1 for displacements ``s`` in [-1, 1] (cells)."""
+    return jnp.maximum(-s, 0.0), 1.0 - jnp.abs(s), jnp.maximum(s, 0.0)
+
+
+def _slopes(s):
+    """The derivatives of :func:`_hats` in ``s``."""
+    one, zero = jnp.ones_like(s), jnp.zeros_like(s)
+    return jnp.where(s < 0, -one, zero), -jnp.sign(s), jnp.where(s > 0, one, zero)
+
+
+def _contract(table, weights):
+    """Sum a table keyed by offset tuples over its last offset, weighted by ``weights[o + 1]``."""
     out = {}
-    for offs in itertools.product((-1, 0, 1), repeat=len(disp)):
-        w = 1
-        for a, o in enumerate(offs):
-            w = w * hats[a][o + 1]
-        out[offs] = w
+    for offs, v in table.items():
+        term = weights[offs[-1] + 1] * v
+        out[offs[:-1]] = term if offs[:-1] not in out else out[offs[:-1]] + term
     return out
 
 
-def _weighted_sum(weights, nb):
-    return sum(weights[offs] * v for offs, v in nb.items())
+def _hat_sums(nb, disp, slopes=False):
+    """``sum_o w_o(disp) nb[o]`` with the tensor-product hat weights ``w_o``, and with
+    ``slopes=True`` also its derivative in each ``disp[a]``. One axis is contracted at a time (the
+    last first), 3^d + ... + 3 multiply-adds per sum instead of forming all 3^d weight products;
+    a slope's sum shares the contractions of the axes after its own. In 2D the products of the
+    weights are summed directly: there XLA runs that faster (measured at 128^2: 0.08 against 0.12 ms,
+    where in 3D at 64^3 the contractions take 0.50 against 0.71 ms, and 1.15 against 2.28 ms with
+    the tangent)."""
+    d = len(disp)
+    if d < 3:
+        hats = [_hats(s) for s in disp]
+
+        def weighted(per_axis):
+            return sum(
+                math.prod(per_axis[a][o + 1] for a, o in enumerate(offs)) * v for offs, v in nb.items()
+            )
+
+        value = weighted(hats)
+        if not slopes:
+            return value
+        return value, [weighted([*hats[:a], _slopes(disp[a]), *hats[a + 1 :]]) for a in range(d)]
+    level = {None: nb}  # which derivative -> table of partial sums keyed by the leading offsets
+    for a in reversed(range(d)):
+        hats = _hats(disp[a])
+        new = {which: _contract(table, hats) for which, table in level.items()}
+        if slopes:
+            new[a] = _contract(level[None], _slopes(disp[a]))
+        level = new
+    value = level.pop(None)[()]
+    if not slopes:
+        return value
+    return value, [level[a][()] for a in range(d)]
 
 
 @jax.custom_jvp
 def _hat_interpolate(xp, disp):
-    return _weighted_sum(_hat_weights(disp), neighbours(xp))
+    return _hat_sums(neighbours(xp), disp)
 
 
 @_hat_interpolate.defjvp
@@ -381,9 +414,8 @@ def _hat_interpolate_jvp(primals, tangents):
     # gradient through 10 steps at 128^2 fell from 6.3 to 3.5-3.7 times the forward run).
     xp, disp = primals
     dxp, ddisp = tangents
-    weights = _hat_weights(disp)
-    nb = neighbours(xp)
-    d_out = _weighted_sum(weights, neighbours(dxp))
-    for a, ds in enumerate(ddisp):
-        d_out = d_out + _weighted_sum(_hat_weights(disp, slope_axis=a), nb) * ds
-    return _weighted_sum(weights, nb), d_out
+    value, slopes = _hat_sums(neighbours(xp), disp, slopes=True)
+    d_out = _hat_sums(neighbours(dxp), disp)
+    for slope, ds in zip(slopes, ddisp):
+        d_out = d_out + slope * ds
+    return value, d_out

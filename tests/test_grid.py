@@ -32,6 +32,32 @@ def test_sample_displaced_equals_gather_sampling(ndim, periodic):
     np.testing.assert_allclose(hi, hi_ref, atol=1e-12)
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_sample_displaced_derivatives_match_central_differences(ndim):
+    """The hand-written JVP (per-axis contractions in 3D) against float64 central differences, and
+    reverse mode against it (<J v, w> = <v, J^T w>), away from the kinks at integer displacements."""
+    key = jax.random.PRNGKey(10 + ndim)
+    k = jax.random.split(key, 2 * ndim + 3)
+    shape = (6,) * ndim
+    qp = jax.random.normal(k[0], tuple(n + 2 for n in shape), jnp.float64)
+    disp = [jax.random.uniform(k[1 + a], shape, jnp.float64, 0.1, 0.9) * (-1) ** a for a in range(ndim)]
+    dq = jax.random.normal(k[ndim + 1], qp.shape, jnp.float64)
+    dd = [jax.random.normal(k[ndim + 2 + a], shape, jnp.float64) for a in range(ndim)]
+    f = lambda q, d: sample_displaced(q, d)
+    _, jv = jax.jvp(f, (qp, disp), (dq, dd))
+    h = 1e-6
+    fd = (
+        f(qp + h * dq, [d + h * e for d, e in zip(disp, dd)])
+        - f(qp - h * dq, [d - h * e for d, e in zip(disp, dd)])
+    ) / (2 * h)
+    np.testing.assert_allclose(jv, fd, rtol=1e-7, atol=1e-8)
+    w = jax.random.normal(k[-1], shape, jnp.float64)
+    cq, cd = jax.vjp(f, qp, disp)[1](w)
+    lhs = float(jnp.vdot(jv, w))
+    rhs = float(jnp.vdot(cq, dq) + sum(jnp.vdot(c, e) for c, e in zip(cd, dd)))
+    assert abs(lhs - rhs) <= 1e-10 * abs(lhs)
+
+
 def test_linear_sampling_is_exact_for_linear_fields_and_cubic_for_cubics_in_the_interior():
     g = je.Grid((16, 12), (0.1, 0.2), origin=(-0.5, 0.3))
     bcs = je.closed_box(2)
