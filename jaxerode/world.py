@@ -401,10 +401,13 @@ def obstacle_fields(config: Config, t, dtype, bodies: solid.Bodies | None = None
             parts.append(solid.sample(bodies, x, "phi"))
         return jnp.concatenate(parts)
 
-    phi = jnp.min(distances(g.cell_centres(dtype)), axis=0)
+    # A still obstacle's fields depend on nothing a rollout carries, so XLA hoists them out of its
+    # loop; the barriers keep it from also constant-folding them from the coordinates (at 128^3 that
+    # doubled the compile time, 11 to 22 s, and added 0.8 GB).
+    phi = jnp.min(distances(jax.lax.optimization_barrier(g.cell_centres(dtype))), axis=0)
     u_solid = []
     for a in range(g.ndim):
-        xf = g.face_centres(a, dtype)
+        xf = jax.lax.optimization_barrier(g.face_centres(a, dtype))
         vels = [ob.velocity_at(xf, t)[..., a][None] for ob in config.obstacles]
         if bodies is not None:
             vels.append(solid.rigid_velocity(bodies, xf)[..., a])
