@@ -372,9 +372,9 @@ def _hat_sums(nb, disp, slopes=False):
     ``slopes=True`` also its derivative in each ``disp[a]``. One axis is contracted at a time (the
     last first), 3^d + ... + 3 multiply-adds per sum instead of forming all 3^d weight products;
     a slope's sum shares the contractions of the axes after its own. In 2D the products of the
-    weights are summed directly: there XLA runs that faster (measured at 128^2: 0.08 against 0.12 ms,
-    where in 3D at 64^3 the contractions take 0.50 against 0.71 ms, and 1.15 against 2.28 ms with
-    the tangent)."""
+    weights are summed directly: there XLA runs that faster (measured in isolation at 128^2: 0.08
+    against 0.12 ms, where at 64^3 the contractions take 0.42 to 0.50 against 0.71 ms, and 1.2
+    against 1.7 to 2.3 ms with the tangent)."""
     d = len(disp)
     if d < 3:
         hats = [_hats(s) for s in disp]

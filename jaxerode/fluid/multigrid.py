@@ -114,8 +114,9 @@ def stencil_operator(grid: Grid, weights, dirichlet=None):
 
 def restrict(r: jnp.ndarray) -> jnp.ndarray:
     """Mean of each block of 2^d cells."""
-    # A sum of 2^d strided slices, not a reshaped mean: XLA's CPU reduction over the interleaved
-    # block axes took half of a 128^2 V-cycle's time.
+    # A sum of 2^d strided slices, not a reshaped mean, which XLA compiles to a slow CPU reduction
+    # over the interleaved block axes (projections interleaved in one process: 11.2 to 10.2 ms at
+    # 256^2, 46.2 to 41.4 ms at 64^3, no change at 128^2).
     total = 0
     for offs in itertools.product((0, 1), repeat=r.ndim):
         total = total + r[tuple(slice(o, None, 2) for o in offs)]
