@@ -122,6 +122,43 @@ def test_multigrid_needs_far_fewer_iterations_than_jacobi():
     assert it_mg * 4 < it_j, (it_mg, it_j)
 
 
+VCYCLE_CASES = {
+    "channel_2d": PROJECTION_CASES["channel_2d"],
+    "obstacle_3d": dict(
+        shape=(8, 8, 8), obstacles=(je.Obstacle("cylinder", (0.5, 0.5, 0.5), (0.2, 0.3), angular_velocity=(1.0, 0.0, 2.0)),)
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(VCYCLE_CASES))
+def test_split_gauss_seidel_vcycle_is_the_masked_one_and_symmetric(case):
+    """The sub-lattice Gauss-Seidel V-cycle equals the whole-grid one under colour masks (the same
+    updates, half the work) and, assembled column by column in float64, is symmetric positive
+    definite as PCG requires."""
+    from jaxerode.fluid import multigrid
+    from jaxerode.fluid.pressure import face_weights
+
+    cfg = _case_config(**VCYCLE_CASES[case])
+    g, bcs = cfg.grid, cfg.boundaries
+    phi, _ = obstacle_fields(cfg, 0.3, jnp.float64)
+    weights = face_weights(g, bcs, fluid_fractions(g, bcs, phi, jnp.float64))
+    _, _, fluid = multigrid.stencil_operator(g, weights)
+    assert 0 < float(jnp.sum(fluid)) < fluid.size  # an obstacle is in the box
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def assemble(smoother, weights, fluid):
+        vcycle = multigrid.vcycle_preconditioner(g, bcs, weights, fluid, 2, smoother=smoother, min_cells=2)
+        eye = jnp.eye(fluid.size, dtype=jnp.float64).reshape((fluid.size, *g.shape))
+        return jax.vmap(vcycle)(eye).reshape(fluid.size, -1)
+
+    m_split = np.asarray(assemble("rbgs", weights, fluid))
+    m_masked = np.asarray(assemble("rbgs_masked", weights, fluid))
+    scale = np.abs(m_masked).max()
+    np.testing.assert_allclose(m_split, m_masked, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(m_split, m_split.T, rtol=0, atol=1e-12 * scale)
+    assert np.linalg.eigvalsh(0.5 * (m_split + m_split.T)).min() > 0
+
+
 def test_projection_keeps_solid_velocity_inside_obstacles():
     cfg = _case_config(**PROJECTION_CASES["moving_obstacles_2d"])
     g, bcs = cfg.grid, cfg.boundaries

@@ -6,10 +6,11 @@ every axis and doubles the spacing; a coarse face's weight is the mean of the fi
 stencil (``stencil_operator``). Restriction is the mean of the 2^d children and prolongation copies
 a coarse value to its children (restriction is 2^-d times the transpose of prolongation).
 
-The smoother is damped Jacobi in 2D and red-black Gauss-Seidel in 3D (``smoother``), ``smoothing``
-sweeps before and after each coarse correction; Gauss-Seidel goes red-black before and black-red
-after, so the sequence of updates is a palindrome and the V-cycle a symmetric positive definite
-operator, as PCG requires.
+The smoother is red-black Gauss-Seidel (``smoother``; damped Jacobi is an option), ``smoothing``
+sweeps before and after each coarse correction, red-black before and black-red after, so the
+sequence of updates is a palindrome and the V-cycle a symmetric positive definite operator, as PCG
+requires. On every level but the coarsest it runs on the parity sub-lattices
+(``_SplitGaussSeidel``), where a half-sweep touches only the cells it updates.
 
 Compiled-code shape matters as much as the arithmetic on CPU: XLA fuses an elementwise producer
 into each consumer, so chained stencils without a materialised array between them recompute every
@@ -71,14 +72,8 @@ def _offset(qp, axis: int, side: int):
     ]
 
 
-def stencil_operator(grid: Grid, weights, dirichlet=None):
-    """The operator ``q -> -div(w grad q)`` in stencil form, its diagonal and the mask of free cells.
-
-    ``A q = diag q - sum_a (lo_a q[i-1] + hi_a q[i+1])`` with ``lo_a = w_a[i] / h_a^2`` and
-    ``hi_a = w_a[i+1] / h_a^2``. Cells whose diagonal vanishes (inside solids) and ``dirichlet``
-    cells (held at q = 0) are identity rows whose neighbours see q = 0; the faces into a Dirichlet
-    cell keep their weight in its neighbours' diagonals.
-    """
+def _stencil(grid: Grid, weights, dirichlet=None):
+    """``stencil_operator`` and its off-diagonal coefficients ``((lo_a, hi_a) per axis)``."""
     diag = 0
     lo_hi = []
     for a, w in enumerate(weights):
@@ -109,6 +104,18 @@ def stencil_operator(grid: Grid, weights, dirichlet=None):
             out = out - lo * _offset(qp, a, -1) - hi * _offset(qp, a, 1)
         return out
 
+    return apply, diag, keep, coeffs
+
+
+def stencil_operator(grid: Grid, weights, dirichlet=None):
+    """The operator ``q -> -div(w grad q)`` in stencil form, its diagonal and the mask of free cells.
+
+    ``A q = diag q - sum_a (lo_a q[i-1] + hi_a q[i+1])`` with ``lo_a = w_a[i] / h_a^2`` and
+    ``hi_a = w_a[i+1] / h_a^2``. Cells whose diagonal vanishes (inside solids) and ``dirichlet``
+    cells (held at q = 0) are identity rows whose neighbours see q = 0; the faces into a Dirichlet
+    cell keep their weight in its neighbours' diagonals.
+    """
+    apply, diag, keep, _ = _stencil(grid, weights, dirichlet)
     return apply, diag, keep
 
 
@@ -147,6 +154,116 @@ def _colours(shape, dtype):
     return red, 1.0 - red
 
 
+class _SplitGaussSeidel:
+    """Red-black Gauss-Seidel on the 2^d parity sub-lattices of a grid with even sides.
+
+    Sub-lattice ``p`` (a parity per axis) holds the cells ``2 i + p``. All neighbours of a cell lie
+    in sub-lattices of the other colour, so a half-sweep updates half the cells reading only the
+    other half: half the work of the whole operator applied under a colour mask
+    (``smoother="rbgs_masked"``). Each colour's 2^(d-1) sub-lattices are stacked on leading axes
+    indexed by the parities of axes 1..d-1 (axis 0's parity follows from the colour), so a
+    half-sweep is one elementwise kernel: along axis ``a >= 1`` a cell's neighbours lie in the
+    other colour's sub-lattice with parity ``a`` flipped (the stack reversed along that axis),
+    along axis 0 in the one at the same stack index; which of the two neighbours is shifted by one
+    cell depends on the parity (a select). Restriction and prolongation act on the sub-lattices
+    directly: the 2^d children of coarse cell ``I`` are entry ``I`` of every sub-lattice.
+    """
+
+    def __init__(self, grid: Grid, coeffs, diag):
+        d = grid.ndim
+        self.ndim = d
+        self.periodic = grid.periodic
+        self.stack = d - 1  # leading stack axes
+        shape = (2,) * self.stack + (1,) * d
+        self.bits = [
+            jnp.arange(2).reshape([2 if b == k else 1 for b in range(len(shape))]) == 1 for k in range(self.stack)
+        ]
+        par = sum(b.astype(jnp.int32) for b in self.bits) % 2
+        self.odd0 = (par == 1, par == 0)  # whether axis 0's parity is odd, red and black
+        inv = 1.0 / diag
+        fields = [inv, diag] + [c for pair in coeffs for c in pair]
+        self.coeffs = [[self.split(f, colour) for f in fields] for colour in (0, 1)]
+
+    def split(self, q, colour: int):
+        """The stacked sub-lattices of one colour (0 red, 1 black) of a whole-grid array."""
+
+        def build(prefix):
+            if len(prefix) == self.stack:
+                p0 = (sum(prefix) + colour) % 2
+                return q[tuple(slice(o, None, 2) for o in (p0, *prefix))]
+            return jnp.stack([build((*prefix, b)) for b in (0, 1)])
+
+        return build(())
+
+    def merge(self, red, black):
+        """The whole-grid array from its stacked red and black sub-lattices."""
+        d = self.ndim
+        m = red.shape[self.stack :]
+        subs = {}
+        for rest in itertools.product((0, 1), repeat=self.stack):
+            par = sum(rest) % 2
+            subs[(par, *rest)] = red[rest]
+            subs[(1 - par, *rest)] = black[rest]
+        stacked = jnp.stack([subs[p] for p in itertools.product((0, 1), repeat=d)]).reshape((2,) * d + m)
+        order = [i for a in range(d) for i in (d + a, a)]
+        return stacked.transpose(order).reshape(tuple(2 * n for n in m))
+
+    def neighbour_sum(self, colour: int, other, coeffs):
+        """``sum_a lo_a x[i - e_a] + hi_a x[i + e_a]`` on the sub-lattices of ``colour``, from
+        ``other``, the stacked values on the other colour."""
+        k, d = self.stack, self.ndim
+        # One padded copy (XLA materialises it) read at static offsets.
+        xp = _pad(other, (True,) * k + tuple(self.periodic))[tuple(slice(1, -1) for _ in range(k))]
+
+        def offset(x, a, s):
+            idx = [slice(None)] * k + [slice(1, n - 1) for n in x.shape[k:]]
+            idx[k + a] = slice(1 + s, x.shape[k + a] - 1 + s)
+            return x[tuple(idx)]
+
+        total = 0
+        for a in range(d):
+            x = xp if a == 0 else lax.rev(xp, (a - 1,))
+            odd = self.odd0[colour] if a == 0 else self.bits[a - 1]
+            # Parity 0: the cell below is one sub-lattice cell lower, the one above aligned.
+            lo = jnp.where(odd, offset(x, a, 0), offset(x, a, -1))
+            hi = jnp.where(odd, offset(x, a, 1), offset(x, a, 0))
+            total = total + coeffs[2 + 2 * a] * lo + coeffs[3 + 2 * a] * hi
+        return total
+
+    def update(self, colour: int, rs, other):
+        """One half-sweep: the new values of ``colour`` from those of the other colour."""
+        coeffs = self.coeffs[colour]
+        return coeffs[0] * (rs[colour] + self.neighbour_sum(colour, other, coeffs))
+
+    def half_sweeps(self, rs, x, colour: int, count: int):
+        """``count`` half-sweeps from ``colour``, ``x`` the values on the other colour; returns
+        ``(last, previous)``: the last colour updated and the other."""
+
+        # A fori_loop, so XLA materialises each half-sweep (fused into the next, it would be
+        # recomputed at every neighbour); a cond picks the colour, whose coefficients are then
+        # static (a dynamic index into them compiled to a copy).
+        def body(i, carry):
+            x, _ = carry
+            red = lambda x: self.update(0, rs, x)
+            black = lambda x: self.update(1, rs, x)
+            return lax.cond((colour + i) % 2 == 0, red, black, x), x
+
+        return lax.fori_loop(0, count, body, (x, x))
+
+    def cycle(self, r, smoothing: int, coarse):
+        """A V-cycle on this level: ``smoothing`` sweeps before and after ``coarse`` (the
+        correction from the next level, a function of the restricted residual)."""
+        rs = (self.split(r, 0), self.split(r, 1))
+        red = self.coeffs[0][0] * rs[0]  # from a zero guess
+        black, red = self.half_sweeps(rs, red, 1, 2 * smoothing - 1)
+        # After a black half-sweep the black residual is zero: only red cells restrict.
+        residual = rs[0] + self.neighbour_sum(0, black, self.coeffs[0]) - self.coeffs[0][1] * red
+        e = coarse(jnp.sum(residual, axis=tuple(range(self.stack))) * (0.5**self.ndim))
+        # The black half-sweep that follows overwrites black cells: only red takes the correction.
+        red, black = self.half_sweeps(rs, red + e, 1, 2 * smoothing)
+        return self.merge(red, black)
+
+
 def vcycle_preconditioner(
     grid: Grid,
     bcs: Boundaries,
@@ -160,30 +277,35 @@ def vcycle_preconditioner(
 ):
     """Return ``r -> z``, one V-cycle from a zero guess on ``-div(w grad q) z = r``.
 
-    ``smoother``: ``"jacobi"`` (damped) or ``"rbgs"`` (red-black Gauss-Seidel); by default Jacobi in
-    2D and Gauss-Seidel in 3D, the faster of the two per smoke step in ``benchmarks/fluid.py``.
+    ``smoother``: ``"rbgs"`` (the default: red-black Gauss-Seidel on the parity sub-lattices,
+    ``_SplitGaussSeidel``), ``"rbgs_masked"`` (the same updates computed on the whole grid under
+    colour masks: the reference, twice the work) or ``"jacobi"`` (damped).
     ``coarse_sweeps``: sweeps on the coarsest grid (default 4 n Jacobi sweeps, at most 200, or n
-    Gauss-Seidel sweeps on its n cells a side). The coarsest grid has at least ``min_cells`` cells a side.
+    Gauss-Seidel sweeps on its n cells a side, masked). The coarsest grid has at least
+    ``min_cells`` cells a side.
     """
     if smoother is None:
-        smoother = "jacobi" if grid.ndim == 2 else "rbgs"
-    if smoother not in ("jacobi", "rbgs"):
-        raise ValueError(f"smoother must be 'jacobi' or 'rbgs', got {smoother!r}")
+        smoother = "rbgs"
+    if smoother not in ("jacobi", "rbgs", "rbgs_masked"):
+        raise ValueError(f"smoother must be 'jacobi', 'rbgs' or 'rbgs_masked', got {smoother!r}")
     grids = levels(grid, min_cells)
     data = []
     w = weights
     for level, g in enumerate(grids):
         if level > 0:
             w = coarsen_weights(grids[level - 1], w)
-        apply, diag, _ = stencil_operator(g, w)
+        apply, diag, _, coeffs = _stencil(g, w)
         inv = 1.0 / diag
+        split = None
         if smoother == "jacobi":
             omega = 0.8 if grid.ndim == 2 else 6.0 / 7.0
             masks = (omega * inv,)
         else:
             red, black = _colours(g.shape, diag.dtype)
             masks = (red * inv, black * inv)
-        data.append((apply, masks, w))
+            if smoother == "rbgs" and level < len(grids) - 1:
+                split = _SplitGaussSeidel(g, coeffs, diag)
+        data.append((apply, masks, split))
     k = len(masks)  # updates per sweep
     if coarse_sweeps is None:
         coarse_sweeps = min(4 * max(grids[-1].shape), 200) if k == 1 else max(grids[-1].shape)
@@ -204,7 +326,9 @@ def vcycle_preconditioner(
         return lax.fori_loop(0, count, update, x)
 
     def cycle(level, r):
-        apply, masks, _ = data[level]
+        apply, masks, split = data[level]
+        if split is not None:
+            return split.cycle(r, smoothing, lambda rc: cycle(level + 1, rc))
         x = masks[0] * r  # the first update from a zero guess
         if level == len(grids) - 1:
             # Jacobi: coarse_sweeps updates; Gauss-Seidel: red (black red) x coarse_sweeps

@@ -44,8 +44,8 @@ class PressureConfig:
         rtol: relative residual ``||b - A q|| / ||b||`` at which PCG stops.
         max_iterations: iteration cap of PCG.
         preconditioner: ``"multigrid"`` (a geometric V-cycle), ``"jacobi"`` or ``"none"``.
-        smoothing: multigrid smoother sweeps (damped Jacobi in 2D, red-black Gauss-Seidel in 3D)
-            before and after each coarse correction.
+        smoothing: multigrid smoother sweeps (red-black Gauss-Seidel) before and after each
+            coarse correction.
     """
 
     rtol: float = 1e-5
