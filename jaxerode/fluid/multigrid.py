@@ -258,7 +258,9 @@ class _SplitGaussSeidel:
         black, red = self.half_sweeps(rs, red, 1, 2 * smoothing - 1)
         # After a black half-sweep the black residual is zero: only red cells restrict.
         residual = rs[0] + self.neighbour_sum(0, black, self.coeffs[0]) - self.coeffs[0][1] * red
-        e = coarse(jnp.sum(residual, axis=tuple(range(self.stack))) * (0.5**self.ndim))
+        # A sum of the stacked slices: a reduction over the stack axes compiled to a slow kernel.
+        total = sum(residual[p] for p in itertools.product((0, 1), repeat=self.stack))
+        e = coarse(total * (0.5**self.ndim))
         # The black half-sweep that follows overwrites black cells: only red takes the correction.
         red, black = self.half_sweeps(rs, red + e, 1, 2 * smoothing)
         return self.merge(red, black)
