@@ -186,14 +186,11 @@ class _SplitGaussSeidel:
 
     def split(self, q, colour: int):
         """The stacked sub-lattices of one colour (0 red, 1 black) of a whole-grid array."""
-
-        def build(prefix):
-            if len(prefix) == self.stack:
-                p0 = (sum(prefix) + colour) % 2
-                return q[tuple(slice(o, None, 2) for o in (p0, *prefix))]
-            return jnp.stack([build((*prefix, b)) for b in (0, 1)])
-
-        return build(())
+        subs = []
+        for rest in itertools.product((0, 1), repeat=self.stack):
+            p0 = (sum(rest) + colour) % 2
+            subs.append(q[tuple(slice(o, None, 2) for o in (p0, *rest))])
+        return jnp.stack(subs).reshape((2,) * self.stack + subs[0].shape)
 
     def merge(self, red, black):
         """The whole-grid array from its stacked red and black sub-lattices."""
