@@ -125,7 +125,8 @@ def test_multigrid_needs_far_fewer_iterations_than_jacobi():
 VCYCLE_CASES = {
     "channel_2d": PROJECTION_CASES["channel_2d"],
     "obstacle_3d": dict(
-        shape=(8, 8, 8), obstacles=(je.Obstacle("cylinder", (0.5, 0.5, 0.5), (0.2, 0.3), angular_velocity=(1.0, 0.0, 2.0)),)
+        shape=(8, 8, 8),
+        obstacles=(je.Obstacle("cylinder", (0.5, 0.5, 0.5), (0.2, 0.3), angular_velocity=(1.0, 0.0, 2.0)),),
     ),
 }
 

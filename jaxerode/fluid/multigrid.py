@@ -176,7 +176,8 @@ class _SplitGaussSeidel:
         self.stack = d - 1  # leading stack axes
         shape = (2,) * self.stack + (1,) * d
         self.bits = [
-            jnp.arange(2).reshape([2 if b == k else 1 for b in range(len(shape))]) == 1 for k in range(self.stack)
+            jnp.arange(2).reshape([2 if b == k else 1 for b in range(len(shape))]) == 1
+            for k in range(self.stack)
         ]
         par = sum(b.astype(jnp.int32) for b in self.bits) % 2
         self.odd0 = (par == 1, par == 0)  # whether axis 0's parity is odd, red and black
