@@ -58,8 +58,9 @@ def _neighbour(q, axis: int, side: int, periodic: bool):
 
 
 def _pad(q, periodic):
-    """One ghost layer on every side: zeros, or the wrapped values along periodic axes."""
-    qp = jnp.pad(q, [(0, 0) if p else (1, 1) for p in periodic])
+    """One ghost layer on every side: zeros, or the wrapped values along periodic axes (``None``:
+    no ghost layer on that axis)."""
+    qp = jnp.pad(q, [(0, 0) if p is None or p else (1, 1) for p in periodic])
     if any(periodic):
         qp = jnp.pad(qp, [(1, 1) if p else (0, 0) for p in periodic], mode="wrap")
     return qp
@@ -174,9 +175,9 @@ class _SplitGaussSeidel:
         self.ndim = d
         self.periodic = grid.periodic
         self.stack = d - 1  # leading stack axes
-        shape = (2,) * self.stack + (1,) * d
+        # bits[k]: whether the parity of axis k + 1 is odd, broadcast over the stacked arrays.
         self.bits = [
-            jnp.arange(2).reshape([2 if b == k else 1 for b in range(len(shape))]) == 1
+            jnp.arange(2).reshape([2 if b == k else 1 for b in range(self.stack + d)]) == 1
             for k in range(self.stack)
         ]
         par = sum(b.astype(jnp.int32) for b in self.bits) % 2
@@ -210,8 +211,8 @@ class _SplitGaussSeidel:
         """``sum_a lo_a x[i - e_a] + hi_a x[i + e_a]`` on the sub-lattices of ``colour``, from
         ``other``, the stacked values on the other colour."""
         k, d = self.stack, self.ndim
-        # One padded copy (XLA materialises it) read at static offsets.
-        xp = _pad(other, (True,) * k + tuple(self.periodic))[tuple(slice(1, -1) for _ in range(k))]
+        # One padded copy (XLA materialises it) read at static offsets; none on the stack axes.
+        xp = _pad(other, (None,) * k + tuple(self.periodic))
 
         def offset(x, a, s):
             idx = [slice(None)] * k + [slice(1, n - 1) for n in x.shape[k:]]
