@@ -21,8 +21,10 @@ import itertools
 import math
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
+from jax.interpreters import ad, batching, mlir
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,12 +182,66 @@ def divergence(u: tuple[jnp.ndarray, ...], spacing: tuple[float, ...], periodic:
     return out
 
 
+def weighted_slices(x: jnp.ndarray, starts, coeffs, shape) -> jnp.ndarray:
+    """``sum_k coeffs[k] * x[starts[k] : starts[k] + shape]`` over the last ``len(shape)`` axes
+    (static starts and weights, dimensionless; the result has the units of ``x``).
+
+    A primitive of its own so that reverse mode reads it back in the same form: its transpose pads
+    the cotangent once and sums shifted slices of that. JAX's own transpose of a slice is a pad per
+    slice, and XLA on the CPU materialised each one (measured: most of the gradient of the advection).
+    """
+    starts = tuple(tuple(int(i) for i in st) for st in starts)
+    inner = x.shape[x.ndim - len(shape) :]
+    for st in starts:
+        if len(st) != len(shape) or any(i < 0 or i + m > k for i, m, k in zip(st, shape, inner)):
+            raise ValueError(f"weighted_slices: start {st} with shape {tuple(shape)} is outside {inner}")
+    return _weighted_slices_p.bind(
+        x, starts=starts, coeffs=tuple(float(c) for c in coeffs), shape=tuple(int(m) for m in shape)
+    )
+
+
+def _weighted_slices_impl(x, *, starts, coeffs, shape):
+    total = 0
+    for st, c in zip(starts, coeffs):
+        total = total + c * x[(Ellipsis, *(slice(i, i + m) for i, m in zip(st, shape)))]
+    return total
+
+
+def _weighted_slices_abstract(x, *, starts, coeffs, shape):
+    return jax.core.ShapedArray(x.shape[: x.ndim - len(shape)] + shape, x.dtype)
+
+
+def _weighted_slices_transpose(ct, x, *, starts, coeffs, shape):
+    d = len(shape)
+    full = x.aval.shape[x.aval.ndim - d :]
+    lo = [max(st[a] for st in starts) for a in range(d)]
+    hi = [max(full[a] - shape[a] - st[a] for st in starts) for a in range(d)]
+    ct_p = jnp.pad(ct, [(0, 0)] * (ct.ndim - d) + list(zip(lo, hi)))
+    back = tuple(tuple(lo[a] - st[a] for a in range(d)) for st in starts)
+    return [_weighted_slices_p.bind(ct_p, starts=back, coeffs=coeffs, shape=full)]
+
+
+def _weighted_slices_batch(args, dims, **params):
+    (x,), (b,) = args, dims
+    return _weighted_slices_p.bind(jnp.moveaxis(x, b, 0), **params), 0
+
+
+_weighted_slices_p = jax.extend.core.Primitive("jaxerode_weighted_slices")
+_weighted_slices_p.def_impl(_weighted_slices_impl)
+_weighted_slices_p.def_abstract_eval(_weighted_slices_abstract)
+mlir.register_lowering(_weighted_slices_p, mlir.lower_fun(_weighted_slices_impl, multiple_results=False))
+ad.deflinear2(_weighted_slices_p, _weighted_slices_transpose)
+batching.primitive_batchers[_weighted_slices_p] = _weighted_slices_batch
+
+
 def faces_to_cells(ua: jnp.ndarray, axis: int, periodic: bool) -> jnp.ndarray:
     """Average a face field onto cell centres along its own axis."""
     if periodic:
         return 0.5 * (ua + jnp.roll(ua, -1, axis=axis))
     n = ua.shape[axis]
-    return 0.5 * (take(ua, axis, 1, n) + take(ua, axis, 0, n - 1))
+    shape = tuple(n - 1 if a == axis else m for a, m in enumerate(ua.shape))
+    starts = [tuple(int(a == axis) for a in range(ua.ndim)), (0,) * ua.ndim]
+    return weighted_slices(ua, starts, (0.5, 0.5), shape)
 
 
 def cells_to_faces(xp: jnp.ndarray, axis: int, periodic: bool) -> jnp.ndarray:
@@ -409,13 +465,92 @@ def _hat_interpolate(xp, disp):
 @_hat_interpolate.defjvp
 def _hat_interpolate_jvp(primals, tangents):
     # Written out rather than traced: the same derivative, but as one weighted sum over the shifted
-    # tangent slices plus one slope per axis, which XLA compiles (and JAX transposes for reverse
-    # mode) into far fewer kernels than the derivative of the weight products (measured: the
-    # gradient through 10 steps at 128^2 fell from 6.3 to 3.5-3.7 times the forward run).
+    # tangent slices plus one slope per axis, which XLA compiles into far fewer kernels than the
+    # derivative of the weight products (measured: the gradient through 10 steps at 128^2 fell
+    # from 6.3 to 3.5-3.7 times the forward run). The weighted sum is a primitive of its own so
+    # that reverse mode gets a transpose in the same gather form (see ``_hat_spread``).
     xp, disp = primals
     dxp, ddisp = tangents
     value, slopes = _hat_sums(neighbours(xp), disp, slopes=True)
-    d_out = _hat_sums(neighbours(dxp), disp)
+    d_out = _hat_weighted_p.bind(dxp, *disp)
     for slope, ds in zip(slopes, ddisp):
         d_out = d_out + slope * ds
     return value, d_out
+
+
+def _trailing_neighbours(xp, d):
+    """:func:`neighbours` over the last ``d`` axes of ``xp`` (leading axes are batch axes)."""
+    lead = xp.ndim - d
+    out = {}
+    for offs in itertools.product((-1, 0, 1), repeat=d):
+        idx = (Ellipsis,) + tuple(slice(1 + o, xp.shape[lead + a] - 1 + o) for a, o in enumerate(offs))
+        out[offs] = xp[idx]
+    return out
+
+
+def _hat_weighted(dxp, *disp):
+    """``sum_o w_o(disp) dxp[. + o]``: linear in the padded ``dxp``; leading axes broadcast."""
+    return _hat_sums(_trailing_neighbours(dxp, len(disp)), disp)
+
+
+def _hat_spread(ct, disp):
+    """The transpose of :func:`_hat_weighted` in ``dxp``: ``dxp_bar[j] = sum_o w_o(disp[j-1-o])
+    ct[j-1-o]``, written as a gather over copies of ``ct`` and ``disp`` padded by two zeros (zero
+    ``ct`` outside adds nothing). JAX's own transpose scatters each shifted slice into a padded
+    array of its own; XLA materialised every one (measured at 128^2: 42% of the gradient's time)."""
+    d = len(disp)
+    widths = [(0, 0)] * (ct.ndim - d) + [(2, 2)] * d
+    ct_p = jnp.pad(ct, widths)
+    disp_p = [jnp.pad(s, widths[-s.ndim :]) for s in disp]
+    n = ct.shape[ct.ndim - d :]
+    total = 0
+    for offs in itertools.product((-1, 0, 1), repeat=d):
+        idx = (Ellipsis,) + tuple(slice(1 - o, 1 - o + n[a] + 2) for a, o in enumerate(offs))
+        weight = math.prod(_hats(s[idx])[o + 1] for s, o in zip(disp_p, offs))
+        total = total + weight * ct_p[idx]
+    return total
+
+
+def _unbroadcast(x, shape):
+    """Sum ``x`` over the leading axes that broadcasting added to an operand of ``shape``."""
+    x = jnp.sum(x, axis=tuple(range(x.ndim - len(shape))))
+    keep = tuple(a for a, (m, k) in enumerate(zip(x.shape, shape)) if m != k)
+    return jnp.sum(x, axis=keep, keepdims=True) if keep else x
+
+
+def _hat_weighted_abstract(dxp, *disp):
+    d = len(disp)
+    lead = jnp.broadcast_shapes(dxp.shape[: dxp.ndim - d], *(s.shape[: s.ndim - d] for s in disp))
+    inner = tuple(m - 2 for m in dxp.shape[dxp.ndim - d :])
+    return jax.core.ShapedArray(lead + inner, dxp.dtype)
+
+
+def _hat_weighted_transpose(ct, dxp, *disp):
+    if not ad.is_undefined_primal(dxp) or any(ad.is_undefined_primal(s) for s in disp):
+        raise NotImplementedError("the hat-weighted sum is linear in its first operand only")
+    if type(ct) is ad.Zero:
+        return (ad.Zero(dxp.aval), *(None for _ in disp))
+    return (_unbroadcast(_hat_spread(ct, disp), dxp.aval.shape), *(None for _ in disp))
+
+
+def _hat_weighted_jvp(primals, tangents):
+    # Only reached by higher derivatives (the first derivative is the primitive itself); the
+    # traced derivative of the jnp form is correct there, if slower.
+    tangents = [ad.instantiate_zeros(t) for t in tangents]
+    return jax.jvp(_hat_weighted, tuple(primals), tuple(tangents))
+
+
+def _hat_weighted_batch(args, dims):
+    # Every operand gets the batch axis in front (size 1 where it has none); the primitive
+    # broadcasts leading axes, so no operand is copied along the batch.
+    moved = [jnp.expand_dims(x, 0) if b is None else jnp.moveaxis(x, b, 0) for x, b in zip(args, dims)]
+    return _hat_weighted_p.bind(*moved), 0
+
+
+_hat_weighted_p = jax.extend.core.Primitive("jaxerode_hat_weighted")
+_hat_weighted_p.def_impl(_hat_weighted)
+_hat_weighted_p.def_abstract_eval(_hat_weighted_abstract)
+mlir.register_lowering(_hat_weighted_p, mlir.lower_fun(_hat_weighted, multiple_results=False))
+ad.primitive_transposes[_hat_weighted_p] = _hat_weighted_transpose
+ad.primitive_jvps[_hat_weighted_p] = _hat_weighted_jvp
+batching.primitive_batchers[_hat_weighted_p] = _hat_weighted_batch

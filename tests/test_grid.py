@@ -10,7 +10,7 @@ import pytest
 import jaxerode as je
 from jaxerode.boundary import pad_cells, pad_face
 from jaxerode.fluid.advect import velocity_on_layout
-from jaxerode.grid import divergence, laplacian, sample, sample_displaced
+from jaxerode.grid import divergence, laplacian, sample, sample_displaced, weighted_slices
 
 
 @pytest.mark.parametrize("periodic", [False, True])
@@ -56,6 +56,53 @@ def test_sample_displaced_derivatives_match_central_differences(ndim):
     lhs = float(jnp.vdot(jv, w))
     rhs = float(jnp.vdot(cq, dq) + sum(jnp.vdot(c, e) for c, e in zip(cd, dd)))
     assert abs(lhs - rhs) <= 1e-10 * abs(lhs)
+
+
+def test_sample_displaced_derivatives_under_vmap_equal_those_of_each_member():
+    """The tangent's weighted sum is a primitive with its own transpose and batching rule: batched
+    forward mode (as ``jax.jacfwd`` runs it) and reverse mode with a batch that only the
+    displacements carry (its transpose sums over the batch) equal the per-member derivatives."""
+    key = jax.random.PRNGKey(3)
+    k = jax.random.split(key, 6)
+    shape = (5, 4)
+    qp = jax.random.normal(k[0], (7, 6), jnp.float64)
+    disp = [jax.random.uniform(k[1 + a], (3, *shape), jnp.float64, -0.9, 0.9) for a in range(2)]
+    dq = jax.random.normal(k[3], (3, 7, 6), jnp.float64)
+    f = lambda q, d0, d1: sample_displaced(q, [d0, d1])
+    jv = jax.vmap(lambda d0, d1, t: jax.jvp(lambda q: f(q, d0, d1), (qp,), (t,))[1])(*disp, dq)
+    loss = lambda q: jnp.sum(jnp.sin(jax.vmap(f, (None, 0, 0))(q, *disp)))
+    g = jax.grad(loss)(qp)
+    g_each = 0.0
+    for m in range(3):
+        _, t = jax.jvp(lambda q, m=m: f(q, disp[0][m], disp[1][m]), (qp,), (dq[m],))
+        np.testing.assert_allclose(jv[m], t, rtol=1e-12, atol=1e-12)
+        g_each = g_each + jax.grad(lambda q, m=m: jnp.sum(jnp.sin(f(q, disp[0][m], disp[1][m]))))(qp)
+    np.testing.assert_allclose(g, g_each, rtol=1e-12, atol=1e-12)
+
+
+def test_weighted_slices_and_its_transpose_equal_plain_slicing():
+    """``grid.weighted_slices`` is a primitive with its own transpose (pad once, then slices) and
+    batching rule: against the sum of plain slices, whose transpose JAX derives, in value, in
+    ``jax.linear_transpose`` (also batched) and in a second derivative; a start outside the array
+    is an error naming it."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (6, 7, 5), jnp.float64)
+    starts, coeffs, shape = [(0, 1, 0), (1, 2, 1), (1, 0, 0)], (0.25, -1.5, 2.0), (5, 4, 4)
+
+    def plain(x):
+        return sum(c * x[tuple(slice(i, i + m) for i, m in zip(s, shape))] for s, c in zip(starts, coeffs))
+
+    def prim(x):
+        return weighted_slices(x, starts, coeffs, shape)
+
+    np.testing.assert_allclose(jax.jit(prim)(x), plain(x), rtol=1e-14)
+    ct = jax.random.normal(jax.random.PRNGKey(1), (3, *shape), jnp.float64)
+    got = jax.vmap(lambda c: jax.linear_transpose(prim, x)(c)[0])(ct)
+    want = jax.vmap(lambda c: jax.linear_transpose(plain, x)(c)[0])(ct)
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-14)
+    hess = lambda f: jax.jacfwd(jax.grad(lambda x: jnp.sum(jnp.sin(f(x)) ** 2)))(x)[2, 3]
+    np.testing.assert_allclose(hess(prim), hess(plain), rtol=1e-12, atol=1e-13)
+    with pytest.raises(ValueError, match=r"start \(2, 0, 0\)"):
+        weighted_slices(x, [(2, 0, 0)], (1.0,), shape)
 
 
 def test_linear_sampling_is_exact_for_linear_fields_and_cubic_for_cubics_in_the_interior():

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 
 from ..boundary import Boundaries, pad_cells, pad_face
-from ..grid import Grid, divergence, faces_to_cells, sample, sample_displaced, take
+from ..grid import Grid, divergence, faces_to_cells, sample, sample_displaced, take, weighted_slices
 
 SCHEMES = ("semi_lagrangian", "maccormack", "maccormack_unclamped")
 
@@ -61,14 +61,17 @@ def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
             else:
                 lo.append(slice(1, n + 1))
                 hi.append(slice(1, n + 1))
-        corners = 0
+        starts = []
         for pick_a in (lo, hi):
             for pick_b in (lo, hi):
-                idx = tuple(
-                    pick_a[c] if c == axis else pick_b[c] if c == b else lo[c] for c in range(grid.ndim)
+                starts.append(
+                    tuple(
+                        (pick_a[c] if c == axis else pick_b[c] if c == b else lo[c]).start
+                        for c in range(grid.ndim)
+                    )
                 )
-                corners = corners + up[idx]
-        out.append(0.25 * corners)
+        shape = tuple(sl.stop - sl.start for sl in lo)
+        out.append(weighted_slices(up, starts, (0.25,) * 4, shape))
     return tuple(out)
 
 
