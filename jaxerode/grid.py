@@ -352,12 +352,15 @@ def _catmull_rom(xp, base, frac):
 # Interpolation at points displaced by at most one cell from a layout's own sample points.
 
 
-def neighbours(xp: jnp.ndarray):
-    """All 3^d shifted copies of the interior of a padded array, keyed by offset in {-1, 0, 1}^d."""
+def neighbours(xp: jnp.ndarray, ndim: int | None = None):
+    """All 3^d shifted copies of the interior of a padded array, keyed by offset in {-1, 0, 1}^d,
+    over its last ``ndim`` axes (all of them by default; leading axes are batch axes)."""
+    d = xp.ndim if ndim is None else ndim
+    lead = xp.ndim - d
     out = {}
-    for offs in itertools.product((-1, 0, 1), repeat=xp.ndim):
-        idx = tuple(slice(1 + o, xp.shape[a] - 1 + o) for a, o in enumerate(offs))
-        out[offs] = xp[idx]
+    for offs in itertools.product((-1, 0, 1), repeat=d):
+        idx = tuple(slice(1 + o, xp.shape[lead + a] - 1 + o) for a, o in enumerate(offs))
+        out[offs] = xp[(Ellipsis, *idx)]
     return out
 
 
@@ -478,19 +481,9 @@ def _hat_interpolate_jvp(primals, tangents):
     return value, d_out
 
 
-def _trailing_neighbours(xp, d):
-    """:func:`neighbours` over the last ``d`` axes of ``xp`` (leading axes are batch axes)."""
-    lead = xp.ndim - d
-    out = {}
-    for offs in itertools.product((-1, 0, 1), repeat=d):
-        idx = (Ellipsis,) + tuple(slice(1 + o, xp.shape[lead + a] - 1 + o) for a, o in enumerate(offs))
-        out[offs] = xp[idx]
-    return out
-
-
 def _hat_weighted(dxp, *disp):
     """``sum_o w_o(disp) dxp[. + o]``: linear in the padded ``dxp``; leading axes broadcast."""
-    return _hat_sums(_trailing_neighbours(dxp, len(disp)), disp)
+    return _hat_sums(neighbours(dxp, len(disp)), disp)
 
 
 def _hat_spread(ct, disp):

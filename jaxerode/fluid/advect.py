@@ -49,28 +49,16 @@ def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
             continue
         up = pad_face(ub, b, grid, bcs)
         m = grid.face_shape(axis)[axis]
-        lo, hi = [], []
-        for c in range(grid.ndim):
-            n = grid.shape[c]
-            if c == axis:  # the b-faces half a cell either side of the axis-face
-                lo.append(slice(0, m))
-                hi.append(slice(1, m + 1))
-            elif c == b:  # the b-faces below and above the axis-face's cell centre
-                lo.append(slice(1, n + 1))
-                hi.append(slice(2, n + 2))
-            else:
-                lo.append(slice(1, n + 1))
-                hi.append(slice(1, n + 1))
-        starts = []
-        for pick_a in (lo, hi):
-            for pick_b in (lo, hi):
-                starts.append(
-                    tuple(
-                        (pick_a[c] if c == axis else pick_b[c] if c == b else lo[c]).start
-                        for c in range(grid.ndim)
-                    )
-                )
-        shape = tuple(sl.stop - sl.start for sl in lo)
+        # Along ``axis`` the b-faces half a cell either side of the axis-face; along ``b`` those
+        # below and above the axis-face's cell centre.
+        lo = [0 if c == axis else 1 for c in range(grid.ndim)]
+        hi = [1 if c == axis else 2 if c == b else 1 for c in range(grid.ndim)]
+        shape = [m if c == axis else grid.shape[c] for c in range(grid.ndim)]
+        starts = [
+            tuple(pick_a[c] if c == axis else pick_b[c] if c == b else lo[c] for c in range(grid.ndim))
+            for pick_a in (lo, hi)
+            for pick_b in (lo, hi)
+        ]
         out.append(weighted_slices(up, starts, (0.25,) * 4, shape))
     return tuple(out)
 
