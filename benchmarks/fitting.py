@@ -21,9 +21,12 @@ Cases:
   target <= 1 + n).
 * ``long_rollout_memory``: the peak resident memory of a reverse-mode gradient through ``--mem-steps``
   steps (default 1000) of a 3D flume at 64^3 fluid cells with an eroding block, in a subprocess of
-  its own (``ru_maxrss`` of that process; its memory before the gradient, compilation excluded, is
-  ``rss_before_grad_mb``). Target: under 4 GiB at 1000 steps. Not part of ``--quick`` (minutes per
-  hundred steps on 2 cores); ``--mem-steps 50,100`` measures the scaling with fewer steps.
+  its own. ``peak_rss_mb`` is that process's peak, compilation included (``rss_before_grad_mb``:
+  its peak when compilation ended); ``grad_peak_rss_mb`` is the peak while the gradient runs, after
+  the heap has handed back what the compiler freed (``resident_after_trim_mb``) and the
+  high-water mark has been reset, as in a process that loads the executable from the persistent
+  compilation cache. Target: under 4 GiB at 1000 steps. Not part of ``--quick`` (about an hour
+  per 1000 steps on 2 cores); ``--mem-steps 50,100`` measures the scaling with fewer steps.
 
 Usage::
 
@@ -186,6 +189,40 @@ def gradient_cost(steps: int, repeats: int) -> dict:
     return out
 
 
+def _vm_mb(key: str) -> float | None:
+    """``VmRSS`` (resident now) or ``VmHWM`` (its high-water mark) of this process (MB), from
+    ``/proc/self/status``; None where there is no such file."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def _trim_heap() -> None:
+    """Return the C heap's free memory to the system (glibc ``malloc_trim``; a no-op elsewhere)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _reset_hwm() -> bool:
+    """Reset this process's ``VmHWM`` to its resident size (Linux ``clear_refs``); False where
+    that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def memory_child(steps: int, chunk: int | None) -> dict:
     """In its own process: one reverse-mode gradient of the SDF loss through ``steps`` 3D steps."""
     jax = _x64()
@@ -208,9 +245,18 @@ def memory_child(steps: int, chunk: int | None) -> dict:
     compiled = grad.lower(theta).compile()
     compile_s = time.perf_counter() - t0
     before = peak_rss_mb()
+    resident = _vm_mb("VmRSS")
+    # XLA's compilation of the 3D gradient holds gigabytes for a while, and the C heap keeps what
+    # it freed. Handing that back and resetting the high-water mark separate the gradient's own
+    # peak from the compilation's (a process that loads the executable from the persistent
+    # compilation cache never pays the latter).
+    _trim_heap()
+    trimmed = _vm_mb("VmRSS")
+    hwm_reset = _reset_hwm()
     t1 = time.perf_counter()
     g = np.asarray(jax.block_until_ready(compiled(theta)))
     run_s = time.perf_counter() - t1
+    grad_peak = _vm_mb("VmHWM") if hwm_reset else None
     return {
         "steps": steps,
         "dt": dt,
@@ -220,7 +266,11 @@ def memory_child(steps: int, chunk: int | None) -> dict:
         "checkpoint": problem._mode(chunk or _chunk(steps)),
         "dtype": str(theta.dtype),
         "rss_before_grad_mb": round(before, 1),
-        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "resident_before_grad_mb": None if resident is None else round(resident, 1),
+        "resident_after_trim_mb": None if trimmed is None else round(trimmed, 1),
+        "grad_peak_rss_mb": None if grad_peak is None else round(grad_peak, 1),
+        # getrusage may read the reset high-water mark: the larger of the two is the process's
+        "peak_rss_mb": round(max(before, peak_rss_mb()), 1),
         "compile_s": round(compile_s, 1),
         "grad_s": round(run_s, 1),
         "s_per_step": round(run_s / steps, 3),
@@ -254,7 +304,9 @@ def long_rollout_memory(steps: int, timeout: float, chunk: int | None) -> dict:
     out["child_wall_s"] = round(time.perf_counter() - t0, 1)
     if steps >= 1000:
         out["target_mb"] = MEMORY_TARGET_MB
-        out["meets_target"] = out["peak_rss_mb"] < MEMORY_TARGET_MB
+        out["meets_target_with_compile"] = out["peak_rss_mb"] < MEMORY_TARGET_MB
+        if out.get("grad_peak_rss_mb") is not None:
+            out["meets_target_gradient"] = out["grad_peak_rss_mb"] < MEMORY_TARGET_MB
     return out
 
 

@@ -185,8 +185,10 @@ class Problem(_Objective):
 
     def simulate(self, theta):
         """The bodies at every target time (a tuple, in the targets' order)."""
-        params = self.params(theta)
-        state, out, done = self._state0, [], 0
+        return self._simulate_from(self._state0, self.params(theta))
+
+    def _simulate_from(self, state, params):
+        out, done = [], 0
         for n in self.steps:
             if n > done:
                 seg = n - done
@@ -323,6 +325,9 @@ class Joint(_Objective):
         self.parameters = first
         self.scene = problems[0].scene
         self.targets = tuple(t for p in problems for t in p.targets)
+        self.batched = len(problems) > 1 and all(_same_rollout(problems[0], p) for p in problems[1:])
+        if self.batched:
+            self._states0 = jax.tree.map(lambda *xs: jnp.stack(xs), *(p._state0 for p in problems))
 
     @property
     def size(self) -> int:
@@ -341,13 +346,41 @@ class Joint(_Objective):
         return jnp.concatenate(out)
 
     def residuals(self, theta):
-        return jnp.concatenate([p.residuals(self._local(p, theta)) for p in self.problems])
+        """The problems' residuals, stacked in their order. Where the problems differ only in
+        their Params and initial State (the same Config, steps, targets' times and checkpoints),
+        one ``vmap``-ed rollout runs them all: one compilation, and batched kernels on grids
+        too small to keep the cores busy."""
+        thetas = [self._local(p, theta) for p in self.problems]
+        if not self.batched:
+            return jnp.concatenate([p.residuals(t) for p, t in zip(self.problems, thetas)])
+        params = jax.tree.map(
+            lambda *xs: jnp.stack(xs), *(p.params(t) for p, t in zip(self.problems, thetas))
+        )
+        bodies = jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
+        parts = []
+        for i, (p, t) in enumerate(zip(self.problems, thetas)):
+            parts.append(p.residuals_of(jax.tree.map(lambda x, i=i: x[i], bodies), t))
+        return jnp.concatenate(parts)
 
     def iou(self, theta, soft: bool = False) -> list[float]:
         return [x for p in self.problems for x in p.iou(self._local(p, jnp.asarray(theta)), soft)]
 
     def values(self, theta) -> dict:
         return self.parameters.physical(theta)
+
+
+def _same_rollout(a: Problem, b: Problem) -> bool:
+    """Whether ``a._simulate_from`` also rolls out ``b``: the same Config, steps and checkpoints,
+    and State and Params of the same structure, shapes and dtypes."""
+    if (a.scene.config, a.steps, a.chunk, a.checkpoint) != (b.scene.config, b.steps, b.chunk, b.checkpoint):
+        return False
+    for x, y in ((a._state0, b._state0), (a.scene.params, b.scene.params)):
+        if jax.tree.structure(x) != jax.tree.structure(y):
+            return False
+        for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)):
+            if jnp.shape(u) != jnp.shape(v) or jnp.result_type(u) != jnp.result_type(v):
+                return False
+    return True
 
 
 def _retheta(f, x):

@@ -82,6 +82,32 @@ def test_settling_radius_recovered_from_a_deposited_bed():
     assert result.iterations <= 30
 
 
+def test_joint_of_like_experiments_runs_one_batched_rollout():
+    """A Joint of baths that differ only in temperature (a Param) runs them as one vmap-ed
+    rollout, with the residuals and their forward-mode tangents of one rollout per problem; a
+    problem with other steps makes the Joint fall back to one rollout each."""
+    steps = 2
+    problems = []
+    for temperature in (300.0, 360.0):
+        scene = scenes.parse(scenes.bath(temperature, steps=steps))
+        target = np.asarray(scene.state.bodies.phi[0]) + 0.003
+        problems.append(
+            Problem(scene, {"acid.A": 120.0, "acid.B": 1000.0}, [Target(steps * 0.02, 0, "sdf", target)])
+        )
+    joint = Joint(problems)
+    assert joint.batched
+    theta = jnp.asarray(joint.theta0()) + jnp.array([0.1, -0.2])
+    tangent = jnp.array([0.3, 0.7])
+    batched = jax.jit(lambda t: jax.jvp(joint.residuals, (t,), (tangent,)))(theta)
+    looped = jax.jit(lambda t: [jax.jvp(p.residuals, (t,), (tangent,)) for p in problems])(theta)
+    for k in range(2):
+        ref = np.concatenate([np.asarray(r[k]) for r in looped])
+        assert np.max(np.abs(ref)) > 0
+        np.testing.assert_allclose(np.asarray(batched[k]), ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    later = Problem(problems[1].scene, {"acid.A": 120.0, "acid.B": 1000.0}, [Target(0.02, 0, "sdf", target)])
+    assert not Joint([problems[0], later]).batched
+
+
 CONSTANTS = {
     "flume": (
         _flume,
