@@ -68,6 +68,7 @@ def test_arrhenius_A_and_B_recovered_from_two_temperatures():
     assert result.iterations <= 30 and result.converged, result.reason
 
 
+@pytest.mark.slow
 def test_settling_radius_recovered_from_a_deposited_bed():
     """The particle radius from the bed deposited after 1.5 s, started from half of it: within 2%
     in at most 30 iterations (the alias settling.radius)."""
@@ -82,6 +83,7 @@ def test_settling_radius_recovered_from_a_deposited_bed():
     assert result.iterations <= 30
 
 
+@pytest.mark.slow
 def test_joint_of_like_experiments_runs_one_batched_rollout():
     """A Joint of baths that differ only in temperature (a Param) runs them as one vmap-ed
     rollout, with the residuals and their forward-mode tangents of one rollout per problem; a

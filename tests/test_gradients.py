@@ -69,7 +69,9 @@ def _central_difference(loss, args, direction, h):
     return (plus - minus) / (2 * h)
 
 
-@pytest.mark.parametrize("advection", ["maccormack_unclamped", "semi_lagrangian"])
+@pytest.mark.parametrize(
+    "advection", [pytest.param("maccormack_unclamped", marks=pytest.mark.slow), "semi_lagrangian"]
+)
 @pytest.mark.parametrize("which", ["buoyancy", "kappa", "initial_field"])
 def test_gradient_matches_central_differences(which, advection):
     loss, grad, jvp, args = smoke_problem(advection)
