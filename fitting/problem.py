@@ -327,7 +327,7 @@ class Joint(_Objective):
         self.targets = tuple(t for p in problems for t in p.targets)
         self.batched = len(problems) > 1 and all(_same_rollout(problems[0], p) for p in problems[1:])
         if self.batched:
-            self._states0 = jax.tree.map(lambda *xs: jnp.stack(xs), *(p._state0 for p in problems))
+            self._states0 = _stack([p._state0 for p in problems])
 
     @property
     def size(self) -> int:
@@ -353,9 +353,7 @@ class Joint(_Objective):
         thetas = [self._local(p, theta) for p in self.problems]
         if not self.batched:
             return jnp.concatenate([p.residuals(t) for p, t in zip(self.problems, thetas)])
-        params = jax.tree.map(
-            lambda *xs: jnp.stack(xs), *(p.params(t) for p, t in zip(self.problems, thetas))
-        )
+        params = _stack([p.params(t) for p, t in zip(self.problems, thetas)])
         bodies = jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
         parts = []
         for i, (p, t) in enumerate(zip(self.problems, thetas)):
@@ -367,6 +365,11 @@ class Joint(_Objective):
 
     def values(self, theta) -> dict:
         return self.parameters.physical(theta)
+
+
+def _stack(trees):
+    """Pytrees of one structure stacked leaf by leaf along a new leading axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def _same_rollout(a: Problem, b: Problem) -> bool:
