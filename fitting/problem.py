@@ -82,9 +82,18 @@ class _Objective:
 
     @property
     def jitted_loss(self):
-        """``loss``, jitted once per object."""
+        """``loss`` for reports (a fit's start): the rollout is the compiled ``jitted_simulate``
+        that ``iou`` and the pictures use too, the residuals a small jitted function of its bodies,
+        so a fit compiles one forward rollout, not two."""
         if not hasattr(self, "_jloss"):
-            self._jloss = jax.jit(self.loss)
+            residuals = jax.jit(self._residuals_of_all)
+
+            def loss(theta):
+                theta = jnp.asarray(theta)
+                r = residuals(self._simulated(theta), theta)
+                return 0.5 * jnp.sum(r * r)
+
+            self._jloss = loss
         return self._jloss
 
 
@@ -265,11 +274,19 @@ class Problem(_Objective):
             self._jsim = jax.jit(self.simulate)
         return self._jsim
 
+    def _simulated(self, theta):
+        return self.jitted_simulate(theta)
+
+    def _residuals_of_all(self, bodies, theta):
+        return self.residuals_of(bodies, theta)
+
     def iou(self, theta, soft: bool = False) -> list[float]:
         """IoU of each target with the simulation at ``theta``, a report, not a loss: of the
         binary silhouettes (mask > 1/2) or insides (``phi < 0``), or with ``soft`` of the soft
         masks and smoothed occupancies the losses use."""
-        bodies = self.jitted_simulate(jnp.asarray(theta))
+        return self._iou_of(self.jitted_simulate(jnp.asarray(theta)), soft)
+
+    def _iou_of(self, bodies, soft: bool) -> list[float]:
         out = []
         for t, b in zip(self.targets, bodies):
             h = float(self._h[t.slot])
@@ -350,18 +367,36 @@ class Joint(_Objective):
         their Params and initial State (the same Config, steps, targets' times and checkpoints),
         one ``vmap``-ed rollout runs them all: one compilation, and batched kernels on grids
         too small to keep the cores busy."""
-        thetas = [self._local(p, theta) for p in self.problems]
         if not self.batched:
+            thetas = [self._local(p, theta) for p in self.problems]
             return jnp.concatenate([p.residuals(t) for p, t in zip(self.problems, thetas)])
-        params = _stack([p.params(t) for p, t in zip(self.problems, thetas)])
-        bodies = jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
-        parts = []
-        for i, (p, t) in enumerate(zip(self.problems, thetas)):
-            parts.append(p.residuals_of(jax.tree.map(lambda x, i=i: x[i], bodies), t))
+        return self._residuals_of_all(self._unstack(self._simulate_batched(theta)), theta)
+
+    def _simulate_batched(self, theta):
+        """Every problem's bodies at its target times from one ``vmap``-ed rollout (stacked)."""
+        params = _stack([p.params(self._local(p, theta)) for p in self.problems])
+        return jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
+
+    def _simulated(self, theta):
+        if not self.batched:
+            return tuple(p.jitted_simulate(self._local(p, theta)) for p in self.problems)
+        if not hasattr(self, "_jsim"):
+            self._jsim = jax.jit(self._simulate_batched)
+        return self._unstack(self._jsim(theta))
+
+    def _unstack(self, bodies):
+        return tuple(jax.tree.map(lambda x, i=i: x[i], bodies) for i in range(len(self.problems)))
+
+    def _residuals_of_all(self, bodies, theta):
+        """The stacked residuals from each problem's bodies (one entry per problem)."""
+        parts = [p.residuals_of(b, self._local(p, theta)) for p, b in zip(self.problems, bodies)]
         return jnp.concatenate(parts)
 
     def iou(self, theta, soft: bool = False) -> list[float]:
-        return [x for p in self.problems for x in p.iou(self._local(p, jnp.asarray(theta)), soft)]
+        """Each problem's ``iou``; a batched Joint reads them from its one compiled rollout."""
+        theta = jnp.asarray(theta)
+        bodies = self._simulated(theta)
+        return [x for p, b in zip(self.problems, bodies) for x in p._iou_of(b, soft)]
 
     def values(self, theta) -> dict:
         return self.parameters.physical(theta)

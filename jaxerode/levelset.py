@@ -26,6 +26,8 @@ arrays (each body has its own). Outside the grid the field is extrapolated linea
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -150,20 +152,75 @@ def _rate(derivs, phi, speed, velocity):
     return rate
 
 
-def rk3(rate_fn, phi, dt):
-    """One TVD Runge-Kutta 3 step (Shu-Osher) of ``phi_t = rate_fn(phi)``; third order in time.
+def rk3(rate_fn, phi, dt, *args):
+    """One TVD Runge-Kutta 3 step (Shu-Osher) of ``phi_t = rate_fn(phi, *args)``; third order in time.
 
     Written in increment form (``phi + dt (k1 + k2 + 4 k3) / 6``, the same scheme), so that where the
     rate is zero ``phi`` is returned bit for bit: a region that does not move does not drift.
+    Traced arrays the rate depends on go in ``args`` (``rate_fn`` may close over traced floats,
+    not over traced integers or booleans); derivatives reach them.
     """
+    fn, consts = jax.closure_convert(rate_fn, phi, *args)
+    return _rk3(fn, phi, dt, *args, *consts)
 
-    def stages(phi, dt):
-        k1 = rate_fn(phi)
-        k2 = rate_fn(phi + dt * k1)
-        k3 = rate_fn(phi + 0.25 * dt * (k1 + k2))
-        return phi + dt / 6.0 * (k1 + k2 + 4.0 * k3)
 
-    return jax.checkpoint(stages)(phi, dt)
+def _stages_unrolled(fn, phi, dt, *consts):
+    k1 = fn(phi, *consts)
+    k2 = fn(phi + dt * k1, *consts)
+    k3 = fn(phi + 0.25 * dt * (k1 + k2), *consts)
+    return phi + dt / 6.0 * (k1 + k2 + 4.0 * k3)
+
+
+def _stages_scanned(fn, phi, dt, *consts):
+    # The arithmetic of _stages_unrolled, with the rate written once in a scan over the stages'
+    # coefficients.
+    arrival = jnp.asarray([1.0, 0.25, 0.0], phi.dtype)  # stage input: phi + (dt a) * sum of k
+    weight = jnp.asarray([1.0, 1.0, 4.0], phi.dtype)
+
+    def stage(carry, coef):
+        q, total, acc = carry
+        a, w = coef
+        k = fn(q, *consts)
+        total = total + k
+        acc = acc + w * k
+        return (phi + (dt * a) * total, total, acc), None
+
+    zero = jnp.zeros_like(phi)
+    (_, _, acc), _ = jax.lax.scan(stage, (phi, zero, zero), (arrival, weight))
+    return phi + dt / 6.0 * acc
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _rk3(fn, phi, dt, *consts):
+    # Undifferentiated, the stages are unrolled: XLA fuses across them (a 160x80x160 level-set
+    # step took 44 ms so, 71 to 83 ms as a scan).
+    return _stages_unrolled(fn, phi, dt, *consts)
+
+
+def _rk3_jvp(fn, primals, tangents):
+    # Differentiated, the stages are a scan, so the rate's derivative (WENO5 per axis and side)
+    # is compiled once instead of three times (docs/architecture.md, "Runge-Kutta stages"); reverse
+    # mode transposes this rule. The checkpoint keeps only the stages' inputs for the backward
+    # pass. Inputs whose tangent is a symbolic zero (spacings, masks) stay constants, as autodiff
+    # would keep them.
+    is_zero = lambda t: isinstance(t, jax.custom_derivatives.SymbolicZero)  # noqa: E731
+    flat_p, tree = jax.tree.flatten(primals)
+    flat_t = jax.tree.leaves(tangents, is_leaf=is_zero)
+    live = [not is_zero(t) for t in flat_t]
+
+    def stages(*xs):
+        it = iter(xs)
+        full = jax.tree.unflatten(tree, [next(it) if keep else p for p, keep in zip(flat_p, live)])
+        return _stages_scanned(fn, *full)
+
+    return jax.jvp(
+        jax.checkpoint(stages),
+        [p for p, keep in zip(flat_p, live) if keep],
+        [t for t, keep in zip(flat_t, live) if keep],
+    )
+
+
+_rk3.defjvp(_rk3_jvp, symbolic_zeros=True)
 
 
 def cfl_rate(spacing, speed=None, velocity=None, dtype=None):
@@ -209,11 +266,11 @@ def advance(
     n = substep_count(rate, dt, cfl, max_substeps)
     sub = dt / n.astype(phi.dtype)
 
-    def rhs(p):
+    def rhs(p, spacing, speed, velocity):
         return motion_rate(p, spacing, speed, velocity, scheme)
 
     def body(p, i):
-        p = jax.lax.cond(i < n, lambda q: rk3(rhs, q, sub), lambda q: q, p)
+        p = jax.lax.cond(i < n, lambda q: rk3(rhs, q, sub, spacing, speed, velocity), lambda q: q, p)
         return p, None
 
     phi, _ = jax.lax.scan(body, phi, jnp.arange(max_substeps, dtype=jnp.int32))
@@ -278,14 +335,14 @@ def reinitialise(phi0, spacing, iterations: int = 20, scheme: str = "weno5", dta
     near = _neighbour_sign_change(phi0)
     dist = _interface_distance(phi0, spacing)
 
-    def rhs(p):
+    def rhs(p, spacing, h, sign, near, dist):
         derivs = [one_sided(p, a, spacing[a], scheme) for a in range(p.ndim)]
         far = -sign * (godunov_norm(derivs, sign) - 1.0)
         fix = -(sign * jnp.abs(p) - dist) / h
         return jnp.where(near, fix, far)
 
     def body(p, _):
-        return rk3(rhs, p, tau), None
+        return rk3(rhs, p, tau, spacing, h, sign, near, dist), None
 
     phi, _ = jax.lax.scan(body, phi0, None, length=iterations)
     return phi

@@ -208,3 +208,41 @@ def test_gradients_through_motion_and_reinit():
         assert abs(float(ad - fd)) <= 1e-4 * abs(float(fd)), (float(ad), float(fd))
     np.testing.assert_allclose(fwd_s, g_s, rtol=1e-10)
     np.testing.assert_allclose(fwd_phi, rev_phi, rtol=1e-10)
+
+
+def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
+    """``rk3`` runs its stages unrolled and differentiates a scan of them: the value is the
+    unrolled arithmetic bit for bit, and forward and reverse derivatives (with respect to the
+    field and a speed passed as an argument, next to a boolean mask) equal autodiff of the
+    unrolled stages."""
+    n, h, dt = 16, 1.0 / 16, 0.01
+    x = _cells((n, n), h)
+    phi0 = jnp.sqrt((x[..., 0] - 0.45) ** 2 + (x[..., 1] - 0.55) ** 2) - 0.3
+    speed0 = -0.4 * (1.0 + x[..., 0])
+    mask = x[..., 1] > 0.5
+    sp = jnp.full(2, h)
+
+    def rate(q, s, m):
+        return jnp.where(m, 0.5, 1.0) * ls.motion_rate(q, sp, s)
+
+    def unrolled(q, s):
+        k1 = rate(q, s, mask)
+        k2 = rate(q + dt * k1, s, mask)
+        k3 = rate(q + 0.25 * dt * (k1 + k2), s, mask)
+        return q + dt / 6.0 * (k1 + k2 + 4.0 * k3)
+
+    def stepped(q, s):
+        return ls.rk3(rate, q, dt, s, mask)
+
+    assert np.array_equal(jax.jit(stepped)(phi0, speed0), jax.jit(unrolled)(phi0, speed0))
+    direction = (jnp.cos(3.0 * x[..., 0]) * x[..., 1], 0.1 * jnp.sin(5.0 * x[..., 1]))
+    tan = jax.jit(lambda q, s: jax.jvp(stepped, (q, s), direction)[1])(phi0, speed0)
+    tan_ref = jax.jit(lambda q, s: jax.jvp(unrolled, (q, s), direction)[1])(phi0, speed0)
+    scale = float(jnp.max(jnp.abs(tan_ref)))
+    assert scale > 0
+    np.testing.assert_allclose(tan, tan_ref, rtol=0, atol=1e-12 * scale)
+    weight = jnp.sin(4.0 * x[..., 0] + 1.0)
+    grads = jax.jit(jax.grad(lambda q, s: jnp.sum(weight * stepped(q, s)), argnums=(0, 1)))(phi0, speed0)
+    refs = jax.jit(jax.grad(lambda q, s: jnp.sum(weight * unrolled(q, s)), argnums=(0, 1)))(phi0, speed0)
+    for g, r in zip(grads, refs):
+        np.testing.assert_allclose(g, r, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(r))))
