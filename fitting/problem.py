@@ -86,11 +86,11 @@ class _Objective:
         that ``iou`` and the pictures use too, the residuals a small jitted function of its bodies,
         so a fit compiles one forward rollout, not two."""
         if not hasattr(self, "_jloss"):
-            residuals = jax.jit(self._residuals_of_all)
+            residuals = jax.jit(self.residuals_of)
 
             def loss(theta):
                 theta = jnp.asarray(theta)
-                r = residuals(self._simulated(theta), theta)
+                r = residuals(self.jitted_simulate(theta), theta)
                 return 0.5 * jnp.sum(r * r)
 
             self._jloss = loss
@@ -274,12 +274,6 @@ class Problem(_Objective):
             self._jsim = jax.jit(self.simulate)
         return self._jsim
 
-    def _simulated(self, theta):
-        return self.jitted_simulate(theta)
-
-    def _residuals_of_all(self, bodies, theta):
-        return self.residuals_of(bodies, theta)
-
     def iou(self, theta, soft: bool = False) -> list[float]:
         """IoU of each target with the simulation at ``theta``, a report, not a loss: of the
         binary silhouettes (mask > 1/2) or insides (``phi < 0``), or with ``soft`` of the soft
@@ -365,37 +359,38 @@ class Joint(_Objective):
     def residuals(self, theta):
         """The problems' residuals, stacked in their order. Where the problems differ only in
         their Params and initial State (the same Config, steps, targets' times and checkpoints),
-        one ``vmap``-ed rollout runs them all: one compilation, and batched kernels on grids
-        too small to keep the cores busy."""
-        if not self.batched:
-            thetas = [self._local(p, theta) for p in self.problems]
-            return jnp.concatenate([p.residuals(t) for p, t in zip(self.problems, thetas)])
-        return self._residuals_of_all(self._unstack(self._simulate_batched(theta)), theta)
+        one ``vmap``-ed rollout runs them all: one compilation instead of one per problem."""
+        return self.residuals_of(self._bodies(theta), theta)
 
-    def _simulate_batched(self, theta):
-        """Every problem's bodies at its target times from one ``vmap``-ed rollout (stacked)."""
+    def _bodies(self, theta):
+        if not self.batched:
+            return tuple(p.simulate(self._local(p, theta)) for p in self.problems)
         params = _stack([p.params(self._local(p, theta)) for p in self.problems])
-        return jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
+        stacked = jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
+        return tuple(jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(self.problems)))
 
-    def _simulated(self, theta):
-        if not self.batched:
-            return tuple(p.jitted_simulate(self._local(p, theta)) for p in self.problems)
+    @property
+    def jitted_simulate(self):
+        """``theta -> `` each problem's bodies at its target times (a tuple, in the problems'
+        order), compiled once: as one batched rollout where the Joint is batched, else each
+        problem's own ``jitted_simulate``."""
         if not hasattr(self, "_jsim"):
-            self._jsim = jax.jit(self._simulate_batched)
-        return self._unstack(self._jsim(theta))
+            if self.batched:
+                self._jsim = jax.jit(self._bodies)
+            else:
+                self._jsim = lambda theta: tuple(
+                    p.jitted_simulate(self._local(p, jnp.asarray(theta))) for p in self.problems
+                )
+        return self._jsim
 
-    def _unstack(self, bodies):
-        return tuple(jax.tree.map(lambda x, i=i: x[i], bodies) for i in range(len(self.problems)))
-
-    def _residuals_of_all(self, bodies, theta):
-        """The stacked residuals from each problem's bodies (one entry per problem)."""
+    def residuals_of(self, bodies, theta):
+        """``residuals`` for each problem's bodies already simulated (``jitted_simulate(theta)``)."""
         parts = [p.residuals_of(b, self._local(p, theta)) for p, b in zip(self.problems, bodies)]
         return jnp.concatenate(parts)
 
     def iou(self, theta, soft: bool = False) -> list[float]:
-        """Each problem's ``iou``; a batched Joint reads them from its one compiled rollout."""
-        theta = jnp.asarray(theta)
-        bodies = self._simulated(theta)
+        """Each problem's ``iou``, from the Joint's one compiled rollout."""
+        bodies = self.jitted_simulate(jnp.asarray(theta))
         return [x for p, b in zip(self.problems, bodies) for x in p._iou_of(b, soft)]
 
     def values(self, theta) -> dict:

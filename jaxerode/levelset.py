@@ -192,8 +192,8 @@ def _stages_scanned(fn, phi, dt, *consts):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _rk3(fn, phi, dt, *consts):
-    # Undifferentiated, the stages are unrolled: XLA fuses across them (a 160x80x160 level-set
-    # step took 44 ms so, 71 to 83 ms as a scan).
+    # Undifferentiated, the stages are unrolled: XLA fuses across them (benchmarks/levelset.py:
+    # a 160x80x160 step took 43 to 44 ms so, 71 to 83 ms as a scan, alternated).
     return _stages_unrolled(fn, phi, dt, *consts)
 
 
@@ -203,10 +203,9 @@ def _rk3_jvp(fn, primals, tangents):
     # mode transposes this rule. The checkpoint keeps only the stages' inputs for the backward
     # pass. Inputs whose tangent is a symbolic zero (spacings, masks) stay constants, as autodiff
     # would keep them.
-    is_zero = lambda t: isinstance(t, jax.custom_derivatives.SymbolicZero)  # noqa: E731
     flat_p, tree = jax.tree.flatten(primals)
-    flat_t = jax.tree.leaves(tangents, is_leaf=is_zero)
-    live = [not is_zero(t) for t in flat_t]
+    flat_t = jax.tree.leaves(tangents, is_leaf=_is_symbolic_zero)
+    live = [not _is_symbolic_zero(t) for t in flat_t]
 
     def stages(*xs):
         it = iter(xs)
@@ -218,6 +217,10 @@ def _rk3_jvp(fn, primals, tangents):
         [p for p, keep in zip(flat_p, live) if keep],
         [t for t, keep in zip(flat_t, live) if keep],
     )
+
+
+def _is_symbolic_zero(t) -> bool:
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
 
 
 _rk3.defjvp(_rk3_jvp, symbolic_zeros=True)

@@ -40,9 +40,9 @@ def main():
     print(f"targets made ({clock():.1f} s); fitting from {start}")
     result = solve.fit(joint, "levenberg_marquardt", max_steps=args.max_steps, callback=C.progress)
     worst = C.print_recovery(result, TRUTH)
-    for temperature, p, target in zip(TEMPERATURES, problems, targets):
-        theta = p.parameters.theta({k: float(v) for k, v in result.values.items()})
-        fit_phi = np.asarray(p.jitted_simulate(theta)[-1].phi[0])
+    fitted = joint.jitted_simulate(result.theta)  # the rollout the fit compiled, both baths
+    for temperature, p, target, bodies in zip(TEMPERATURES, problems, targets, fitted):
+        fit_phi = np.asarray(bodies[-1].phi[0])
         phi0 = np.asarray(p.scene.state.bodies.phi[0])
         depth = np.sum(phi0 < 0) - np.sum(np.asarray(target.data) < 0)
         print(f"  {temperature:.0f} K: the target lost {depth} of {np.sum(phi0 < 0)} body cells")
