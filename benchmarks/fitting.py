@@ -12,8 +12,11 @@ Cases:
   ``examples/fitting``): erosion k and tau_c of the flume (start 2x k, 0.5x tau_c), Arrhenius A and B
   from baths at 300 K and 360 K (a ``Joint``; start 2x A, 0.5x B), the settling radius of the tank
   (start 0.5x). Levenberg-Marquardt, forward-mode Jacobian. ``rel_err`` is the largest relative error
-  over the case's parameters, ``iterations`` the solver steps, ``wall_s`` the solve (after its
-  compile; ``total_wall_s`` includes the compile and the making of the target).
+  over the case's parameters, ``iterations`` the solver steps, ``wall_s`` the solve with its
+  compilation (``FitResult.wall_s``), ``total_wall_s`` the whole case: the scenes, the synthetic
+  targets, the solve, the standard errors and the IoU report.
+  Every case also reports ``trace_s``, ``lower_s`` and ``xla_compile_s``: the seconds JAX spent
+  tracing, lowering and XLA compiling in it (``jax.monitoring``'s events).
 * ``gradient_cost``: on the flume rolled out for ``--grad-steps`` steps (default 200 of 0.002 s;
   both k and tau_c free, the SDF loss), the compiled time of one gradient over one compiled forward
   rollout (the loss), median of ``--repeats`` runs, compile excluded: ``grad_over_forward_rev``
@@ -58,6 +61,27 @@ TAG = "@@fitting-bench "
 MEMORY_TARGET_MB = 4096.0
 
 
+# seconds spent tracing to jaxprs, lowering and compiling with XLA in the current case
+_COMPILE_EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+    "/jax/core/compile/backend_compile_duration": "xla_compile_s",
+}
+_compile_times = dict.fromkeys(_COMPILE_EVENTS.values(), 0.0)
+
+
+def _watch_compiles():
+    """Add JAX's tracing, lowering and XLA compilation times (s) to ``_compile_times``, from the
+    events ``jax.monitoring`` reports."""
+    import jax.monitoring
+
+    def listen(event, seconds, **_):
+        if event in _COMPILE_EVENTS:
+            _compile_times[_COMPILE_EVENTS[event]] += seconds
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+
+
 def _x64():
     import jax
 
@@ -66,16 +90,15 @@ def _x64():
 
 
 def _synthetic(scene, truth, time_s):
-    import jax.numpy as jnp
     import numpy as np
 
     from fitting.problem import Problem
     from fitting.targets import Target
 
-    jax = _x64()
+    _x64()
     phi0 = np.asarray(scene.state.bodies.phi[0])
     p = Problem(scene, list(truth), [Target(time_s, 0, "sdf", phi0)])
-    bodies = jax.jit(p.simulate)(jnp.asarray(p.parameters.theta(truth)))[-1]
+    bodies = p.jitted_simulate(p.parameters.theta(truth))[-1]
     return Target(time_s, 0, "sdf", np.asarray(bodies.phi[0]))
 
 
@@ -333,6 +356,7 @@ def main(argv=None) -> int:
             ap.error(f"unknown case {c!r}; cases: {', '.join(CASES)}")
     repeats = args.repeats or (3 if args.quick else 7)
     info = machine()
+    _watch_compiles()
     failed = 0
     t_all = time.perf_counter()
     for case in cases:
@@ -341,6 +365,7 @@ def main(argv=None) -> int:
             log(f"[fitting bench] {case}{'' if steps is None else f' {steps} steps'} ...")
             row = {"case": case, "load_avg_1min_before": load_avg()}
             t0 = time.perf_counter()
+            _compile_times.update(dict.fromkeys(_compile_times, 0.0))
             try:
                 if case in ("erosion", "arrhenius", "settling"):
                     row.update(recovery(case, args.max_steps))
@@ -353,6 +378,7 @@ def main(argv=None) -> int:
             if "error" in row:
                 failed += 1
             row["case_wall_s"] = round(time.perf_counter() - t0, 1)
+            row.update({k: round(v, 1) for k, v in _compile_times.items()})
             row["load_avg_1min_after"] = load_avg()
             if case != "long_rollout_memory":
                 row["peak_rss_mb"] = round(peak_rss_mb(), 1)  # this process so far

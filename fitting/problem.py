@@ -80,21 +80,19 @@ class _Objective:
         r = self.residuals(theta)
         return 0.5 * jnp.sum(r * r)
 
-    @property
-    def jitted_loss(self):
-        """``loss`` for reports (a fit's start): the rollout is the compiled ``jitted_simulate``
-        that ``iou`` and the pictures use too, the residuals a small jitted function of its bodies,
-        so a fit compiles one forward rollout, not two."""
-        if not hasattr(self, "_jloss"):
-            residuals = jax.jit(self.residuals_of)
+    def jitted_residuals(self, theta):
+        """``residuals`` for reports (a fit's start loss), from ``jitted_simulate`` (the compiled
+        rollout that ``iou`` and the pictures use) and a small jitted residual function of its
+        bodies: no second rollout to compile."""
+        if not hasattr(self, "_jres"):
+            self._jres = jax.jit(self.residuals_of)
+        theta = jnp.asarray(theta)
+        return self._jres(self.jitted_simulate(theta), theta)
 
-            def loss(theta):
-                theta = jnp.asarray(theta)
-                r = residuals(self.jitted_simulate(theta), theta)
-                return 0.5 * jnp.sum(r * r)
-
-            self._jloss = loss
-        return self._jloss
+    def jitted_loss(self, theta):
+        """``loss`` from ``jitted_residuals`` (a fit's start)."""
+        r = self.jitted_residuals(theta)
+        return 0.5 * jnp.sum(r * r)
 
 
 class Problem(_Objective):
@@ -197,18 +195,18 @@ class Problem(_Objective):
         return self._simulate_from(self._state0, self.params(theta))
 
     def _simulate_from(self, state, params):
-        out, done = [], 0
+        return _jit_segments(state, params, self.scene.config, self._plan)
+
+    @property
+    def _plan(self):
+        """Per target time: (steps since the last target, checkpoint chunk, checkpoint mode)."""
+        plan, done = [], 0
         for n in self.steps:
-            if n > done:
-                seg = n - done
-                chunk = self.chunk or _chunk(seg)
-                chunk = min(chunk, seg)
-                state = je.rollout(
-                    state, params, self.scene.config, seg, chunk=chunk, checkpoint=self._mode(chunk)
-                )
-                done = n
-            out.append(state.bodies)
-        return tuple(out)
+            seg = n - done
+            chunk = min(self.chunk or _chunk(seg), seg) if seg else 0
+            plan.append((seg, chunk, self._mode(chunk) if seg else "chunk"))
+            done = n
+        return tuple(plan)
 
     def _mode(self, chunk: int) -> str:
         if self.checkpoint != "auto":
@@ -267,12 +265,11 @@ class Problem(_Objective):
         parts += [p.reshape(-1) for p in self._regularisation(theta)]
         return jnp.concatenate(parts)
 
-    @property
-    def jitted_simulate(self):
-        """``simulate``, jitted once per problem."""
-        if not hasattr(self, "_jsim"):
-            self._jsim = jax.jit(self.simulate)
-        return self._jsim
+    def jitted_simulate(self, theta):
+        """``simulate``, compiled. The compilation is shared by every problem with the same Config,
+        target steps and checkpoints, and State and Params of the same shapes: a fit and the
+        synthetic target made at its truth, or one experiment at two temperatures."""
+        return self._simulate_from(self._state0, self.params(jnp.asarray(theta)))
 
     def iou(self, theta, soft: bool = False) -> list[float]:
         """IoU of each target with the simulation at ``theta``, a report, not a loss: of the
@@ -397,15 +394,33 @@ class Joint(_Objective):
         return self.parameters.physical(theta)
 
 
+def _segments(state, params, config, plan):
+    """The bodies after each of ``plan``'s segments ``(steps, chunk, checkpoint)`` rolled out in
+    turn from ``state`` (a tuple)."""
+    out = []
+    for seg, chunk, mode in plan:
+        if seg:
+            state = je.rollout(state, params, config, seg, chunk=chunk, checkpoint=mode)
+        out.append(state.bodies)
+    return tuple(out)
+
+
+# Module level, with the Config and plan static, so that problems of one rollout share its
+# compilation; and a jit inside the differentiated residuals too, so that the fit's start loss, the
+# solver's init and its step trace the rollout's Python once (JAX caches the traced jaxpr and
+# its derivatives; XLA inlines the call).
+_jit_segments = eqx.filter_jit(_segments)
+
+
 def _stack(trees):
     """Pytrees of one structure stacked leaf by leaf along a new leading axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def _same_rollout(a: Problem, b: Problem) -> bool:
-    """Whether ``a._simulate_from`` also rolls out ``b``: the same Config, steps and checkpoints,
-    and State and Params of the same structure, shapes and dtypes."""
-    if (a.scene.config, a.steps, a.chunk, a.checkpoint) != (b.scene.config, b.steps, b.chunk, b.checkpoint):
+    """Whether ``a._simulate_from`` also rolls out ``b``: the same Config and plan (steps and
+    checkpoints), and State and Params of the same structure, shapes and dtypes."""
+    if (a.scene.config, a._plan) != (b.scene.config, b._plan):
         return False
     for x, y in ((a._state0, b._state0), (a.scene.params, b.scene.params)):
         if jax.tree.structure(x) != jax.tree.structure(y):

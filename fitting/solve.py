@@ -150,6 +150,35 @@ def standard_errors(problem, theta, residual, jac) -> dict:
     return {k: float(math.sqrt(max(cov_x[i, i], 0.0))) for i, k in enumerate(problem.parameters.names)}
 
 
+def _materialised(residuals):
+    """``residuals`` whose JVP builds the whole Jacobian (``jax.jacfwd``: one rollout carrying all
+    n tangents) and applies it as a matrix.
+
+    optimistix linearises the residuals with ``jax.linearize`` and then applies the linear map
+    twice per step: over the n unit vectors, for the QR solve, and to the step, for the trust
+    region's predicted reduction. Each application was a tangent rollout of its own (recomputing
+    the checkpointed primal), so a step compiled the rollout's derivative twice. Here the
+    linearisation carries ``J`` itself; both applications are matrix products, and so is the
+    transpose a dogleg step asks for.
+    """
+
+    @jax.custom_jvp
+    def fn(theta):
+        return residuals(theta)
+
+    def with_aux(theta):
+        r = residuals(theta)
+        return r, r
+
+    @fn.defjvp
+    def fn_jvp(primals, tangents):
+        (theta,), (dtheta,) = primals, tangents
+        jac, r = jax.jacfwd(with_aux, has_aux=True)(theta)
+        return r, jac @ dtheta
+
+    return fn
+
+
 def _physical(problem: Problem, theta):
     return [f.to_physical(t) for f, t in zip(problem.parameters.items, problem.parameters._split(theta))]
 
@@ -192,6 +221,8 @@ def fit(
     opt = make_solver(solver, rtol, atol)
     options = {"jac": mode} if least_squares else {"autodiff_mode": mode}
     objective = problem.residuals if least_squares else problem.loss
+    if least_squares and mode == "fwd":
+        objective = _materialised(objective)
 
     def fn(y, args):
         return objective(y), None
@@ -258,7 +289,8 @@ def fit(
         errors = least_squares and problem.size <= 20 and all(f.shape == () for f in problem.parameters.items)
     se = None
     if errors:
-        # the Jacobian the solver linearised at its last accepted point (no new rollout)
+        # the Jacobian the solver linearised at its last accepted point: a matrix already
+        # (``_materialised``), so this compiles a matrix product, not the rollout's derivative
         r, jac = eqx.filter_jit(lambda st: (st.f_info.residual, st.f_info.jac.as_matrix()))(state)
         se = standard_errors(problem, np.asarray(y), r, jac)
     iou, soft = problem.iou(y), problem.iou(y, soft=True)

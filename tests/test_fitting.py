@@ -28,7 +28,7 @@ def _tank():
 def _synthetic(scene, free_truth, time, kind="sdf", camera=None):
     """The body's shape at ``time`` simulated at the true values: an SDF target (or a silhouette)."""
     p = Problem(scene, list(free_truth), [Target(time, 0, "sdf", np.asarray(scene.state.bodies.phi[0]))])
-    bodies = jax.jit(p.simulate)(jnp.asarray(p.parameters.theta(free_truth)))[-1]
+    bodies = p.jitted_simulate(p.parameters.theta(free_truth))[-1]
     if kind == "sdf":
         return Target(time, 0, "sdf", np.asarray(bodies.phi[0]))
     mask = losses.silhouette(bodies, 0, camera, float(np.min(np.asarray(scene.state.bodies.spacing[0]))))
@@ -240,6 +240,24 @@ def test_art_direction_reaches_the_target_silhouette():
     assert start <= 0.8
     result = solve.fit(problem, "lbfgs", max_steps=60)
     assert result.iou[0] >= 0.95, (start, result.iou, result.soft_iou, result.reason)
+
+
+def test_least_squares_jacobian_rule_matches_autodiff():
+    """The residuals' JVP rule that least-squares fits linearise (the Jacobian built once by
+    jacfwd, applied as a matrix): its values, its linear map and that map's transpose equal
+    autodiff of the plain function."""
+
+    def f(t):
+        return jnp.stack([t[0] ** 2 * t[1], jnp.sin(t[1]), t[0] * jnp.exp(t[1]), t[0]])
+
+    theta, v, w = jnp.array([0.3, -1.2]), jnp.array([0.7, 0.4]), jnp.array([1.0, -2.0, 0.5, 3.0])
+    y, lin = jax.linearize(solve._materialised(f), theta)
+    y0, lin0 = jax.linearize(f, theta)
+    np.testing.assert_allclose(y, y0, rtol=1e-15)
+    np.testing.assert_allclose(lin(v), lin0(v), rtol=1e-14)
+    np.testing.assert_allclose(
+        jax.linear_transpose(lin, theta)(w)[0], jax.linear_transpose(lin0, theta)(w)[0], rtol=1e-14
+    )
 
 
 def test_stops_and_errors():

@@ -13,7 +13,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp
 import numpy as np
 import skimage.draw
 import skimage.io
@@ -49,7 +48,7 @@ def synthetic_sdf(scene, truth: dict, time_s: float) -> Target:
     """The body's signed distance at ``time_s`` simulated with the free parameters at ``truth``."""
     phi0 = np.asarray(scene.state.bodies.phi[0])
     p = Problem(scene, list(truth), [Target(time_s, 0, "sdf", phi0)])
-    bodies = jax.jit(p.simulate)(jnp.asarray(p.parameters.theta(truth)))[-1]
+    bodies = p.jitted_simulate(p.parameters.theta(truth))[-1]
     return Target(time_s, 0, "sdf", np.asarray(bodies.phi[0]))
 
 
