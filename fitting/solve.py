@@ -290,7 +290,7 @@ def fit(
     se = None
     if errors:
         # the Jacobian the solver linearised at its last accepted point: a matrix already
-        # (``_materialised``), so this compiles a matrix product, not the rollout's derivative
+        # (``_materialised`` forward, ``jax.jacrev`` reverse), so this compiles no derivative
         r, jac = eqx.filter_jit(lambda st: (st.f_info.residual, st.f_info.jac.as_matrix()))(state)
         se = standard_errors(problem, np.asarray(y), r, jac)
     iou, soft = problem.iou(y), problem.iou(y, soft=True)
