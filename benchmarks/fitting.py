@@ -15,8 +15,8 @@ Cases:
   over the case's parameters, ``iterations`` the solver steps, ``wall_s`` the solve with its
   compilation (``FitResult.wall_s``), ``total_wall_s`` the whole case: the scenes, the synthetic
   targets, the solve, the standard errors and the IoU report.
-  Every case also reports ``trace_s``, ``lower_s`` and ``xla_compile_s``: the seconds JAX spent
-  tracing, lowering and XLA compiling in it (``jax.monitoring``'s events).
+  These and ``gradient_cost`` also report ``trace_s``, ``lower_s`` and ``xla_compile_s``: the
+  seconds JAX spent tracing, lowering and XLA compiling in the case (``jax.monitoring``'s events).
 * ``gradient_cost``: on the flume rolled out for ``--grad-steps`` steps (default 200 of 0.002 s;
   both k and tau_c free, the SDF loss), the compiled time of one gradient over one compiled forward
   rollout (the loss), median of ``--repeats`` runs, compile excluded: ``grad_over_forward_rev``
@@ -68,12 +68,18 @@ _COMPILE_EVENTS = {
     "/jax/core/compile/backend_compile_duration": "xla_compile_s",
 }
 _compile_times = dict.fromkeys(_COMPILE_EVENTS.values(), 0.0)
+_watching = False
 
 
 def _watch_compiles():
     """Add JAX's tracing, lowering and XLA compilation times (s) to ``_compile_times``, from the
-    events ``jax.monitoring`` reports."""
+    events ``jax.monitoring`` reports (once per process)."""
     import jax.monitoring
+
+    global _watching
+    if _watching:
+        return
+    _watching = True
 
     def listen(event, seconds, **_):
         if event in _COMPILE_EVENTS:
@@ -378,7 +384,8 @@ def main(argv=None) -> int:
             if "error" in row:
                 failed += 1
             row["case_wall_s"] = round(time.perf_counter() - t0, 1)
-            row.update({k: round(v, 1) for k, v in _compile_times.items()})
+            if case != "long_rollout_memory":  # its child process compiles; it reports compile_s
+                row.update({k: round(v, 1) for k, v in _compile_times.items()})
             row["load_avg_1min_after"] = load_avg()
             if case != "long_rollout_memory":
                 row["peak_rss_mb"] = round(peak_rss_mb(), 1)  # this process so far

@@ -266,8 +266,9 @@ class Problem(_Objective):
         return jnp.concatenate(parts)
 
     def jitted_simulate(self, theta):
-        """``simulate``, compiled. The compilation is shared by every problem with the same Config,
-        target steps and checkpoints, and State and Params of the same shapes: a fit and the
+        """``simulate`` with the free parameters applied outside the compiled rollout (a jit at
+        module level), so that every problem with the same Config, target steps and checkpoints,
+        and State and Params of the same shapes and dtypes shares one compilation: a fit and the
         synthetic target made at its truth, or one experiment at two temperatures."""
         return self._simulate_from(self._state0, self.params(jnp.asarray(theta)))
 
@@ -366,19 +367,16 @@ class Joint(_Objective):
         stacked = jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
         return tuple(jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(self.problems)))
 
-    @property
-    def jitted_simulate(self):
-        """``theta -> `` each problem's bodies at its target times (a tuple, in the problems'
-        order), compiled once: as one batched rollout where the Joint is batched, else each
-        problem's own ``jitted_simulate``."""
-        if not hasattr(self, "_jsim"):
-            if self.batched:
-                self._jsim = jax.jit(self._bodies)
-            else:
-                self._jsim = lambda theta: tuple(
-                    p.jitted_simulate(self._local(p, jnp.asarray(theta))) for p in self.problems
-                )
-        return self._jsim
+    def jitted_simulate(self, theta):
+        """Each problem's bodies at its target times (a tuple, in the problems' order), compiled:
+        one batched rollout where the Joint is batched, else each problem's own
+        ``jitted_simulate``."""
+        theta = jnp.asarray(theta)
+        if not self.batched:
+            return tuple(p.jitted_simulate(self._local(p, theta)) for p in self.problems)
+        if not hasattr(self, "_jbodies"):
+            self._jbodies = jax.jit(self._bodies)
+        return self._jbodies(theta)
 
     def residuals_of(self, bodies, theta):
         """``residuals`` for each problem's bodies already simulated (``jitted_simulate(theta)``)."""

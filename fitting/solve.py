@@ -151,15 +151,16 @@ def standard_errors(problem, theta, residual, jac) -> dict:
 
 
 def _materialised(residuals):
-    """``residuals`` whose JVP builds the whole Jacobian (``jax.jacfwd``: one rollout carrying all
-    n tangents) and applies it as a matrix.
+    """``residuals`` (a flat vector of a flat ``theta``) whose JVP builds the whole Jacobian
+    (``jax.jacfwd``: one rollout carrying all n tangents) and applies it as a matrix.
 
     optimistix linearises the residuals with ``jax.linearize`` and then applies the linear map
     twice per step: over the n unit vectors, for the QR solve, and to the step, for the trust
     region's predicted reduction. Each application was a tangent rollout of its own (recomputing
     the checkpointed primal), so a step compiled the rollout's derivative twice. Here the
     linearisation carries ``J`` itself; both applications are matrix products, and so is the
-    transpose a dogleg step asks for.
+    transpose a dogleg step asks for. The Jacobian is built at every trial point, rejected ones
+    included: for maps with many entries and many rejected steps, reverse mode may be cheaper.
     """
 
     @jax.custom_jvp
@@ -174,7 +175,8 @@ def _materialised(residuals):
     def fn_jvp(primals, tangents):
         (theta,), (dtheta,) = primals, tangents
         jac, r = jax.jacfwd(with_aux, has_aux=True)(theta)
-        return r, jac @ dtheta
+        # full precision where the backend's default would round float32 products (TF32)
+        return r, jnp.matmul(jac, dtheta, precision=jax.lax.Precision.HIGHEST)
 
     return fn
 

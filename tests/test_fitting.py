@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 from fitting import losses, scenes, solve
@@ -245,7 +246,8 @@ def test_art_direction_reaches_the_target_silhouette():
 def test_least_squares_jacobian_rule_matches_autodiff():
     """The residuals' JVP rule that least-squares fits linearise (the Jacobian built once by
     jacfwd, applied as a matrix): its values, its linear map and that map's transpose equal
-    autodiff of the plain function."""
+    autodiff of the plain function; the linear map is one matrix product; and Levenberg-Marquardt,
+    Gauss-Newton and dogleg (which transposes the map) reach Rosenbrock's minimum through it."""
 
     def f(t):
         return jnp.stack([t[0] ** 2 * t[1], jnp.sin(t[1]), t[0] * jnp.exp(t[1]), t[0]])
@@ -258,6 +260,13 @@ def test_least_squares_jacobian_rule_matches_autodiff():
     np.testing.assert_allclose(
         jax.linear_transpose(lin, theta)(w)[0], jax.linear_transpose(lin0, theta)(w)[0], rtol=1e-14
     )
+    assert [e.primitive.name for e in jax.make_jaxpr(lin)(v).eqns] == ["dot_general"]
+
+    rosenbrock = solve._materialised(lambda t: jnp.stack([10 * (t[1] - t[0] ** 2), 1 - t[0]]))
+    for name in solve.LEAST_SQUARES:
+        opt = solve.make_solver(name, rtol=1e-10, atol=1e-12)
+        sol = optx.least_squares(lambda t, _: rosenbrock(t), opt, jnp.array([-1.2, 1.0]), max_steps=100)
+        np.testing.assert_allclose(sol.value, [1.0, 1.0], atol=1e-8, err_msg=name)
 
 
 def test_stops_and_errors():
