@@ -98,14 +98,11 @@ def _x64():
 def _synthetic(scene, truth, time_s):
     import numpy as np
 
-    from fitting.problem import Problem
+    from fitting.problem import simulate_at
     from fitting.targets import Target
 
     _x64()
-    phi0 = np.asarray(scene.state.bodies.phi[0])
-    p = Problem(scene, list(truth), [Target(time_s, 0, "sdf", phi0)])
-    bodies = p.jitted_simulate(p.parameters.theta(truth))[-1]
-    return Target(time_s, 0, "sdf", np.asarray(bodies.phi[0]))
+    return Target(time_s, 0, "sdf", np.asarray(simulate_at(scene, truth, time_s).phi[0]))
 
 
 def recovery(case: str, max_steps: int) -> dict:

@@ -5,12 +5,13 @@ jaxerode: it imports the core, never the reverse).
     Target, Camera                  shapes (meshes, arrays) and silhouettes (PNG + camera)
     fit(problem, solver, mode)      optimistix least squares or minimisers, step by step
     Joint([...])                    several experiments sharing the free constants
+    simulate_at(scene, values, t)   the bodies at t with given constants (synthetic targets)
 
 See docs/fitting.md.
 """
 
 from .free import FreeParameter, Parameters, available
-from .problem import Joint, Problem, Regulariser, fixed_dt
+from .problem import Joint, Problem, Regulariser, fixed_dt, simulate_at
 from .solve import SOLVERS, FitError, FitResult, fit
 from .targets import Camera, Target, load_silhouette
 
@@ -28,5 +29,6 @@ __all__ = [
     "available",
     "fit",
     "fixed_dt",
+    "simulate_at",
     "load_silhouette",
 ]

@@ -26,6 +26,7 @@ from jaxerode import simulate
 
 from . import losses
 from .free import Parameters, parameters
+from .targets import Target
 
 RESIDUALS = ("sdf", "occupancy", "surface", "silhouette")
 # Reverse-mode intermediates of one step per fluid or body cell, in float64 (a bound on what
@@ -191,7 +192,11 @@ class Problem(_Objective):
         return self.parameters.apply(self.scene.params, theta)
 
     def simulate(self, theta):
-        """The bodies at every target time (a tuple, in the targets' order)."""
+        """The bodies at every target time (a tuple, in the targets' order). The rollout is a jit
+        at module level with the free parameters applied outside it, so that every problem with
+        the same Config, target steps and checkpoints, and State and Params of the same shapes and
+        dtypes shares one compilation: a fit and the synthetic target made at its truth, or one
+        experiment at two temperatures."""
         return self._simulate_from(self._state0, self.params(theta))
 
     def _simulate_from(self, state, params):
@@ -266,11 +271,8 @@ class Problem(_Objective):
         return jnp.concatenate(parts)
 
     def jitted_simulate(self, theta):
-        """``simulate`` with the free parameters applied outside the compiled rollout (a jit at
-        module level), so that every problem with the same Config, target steps and checkpoints,
-        and State and Params of the same shapes and dtypes shares one compilation: a fit and the
-        synthetic target made at its truth, or one experiment at two temperatures."""
-        return self._simulate_from(self._state0, self.params(jnp.asarray(theta)))
+        """``simulate``, which is compiled already (the name ``Joint`` shares)."""
+        return self.simulate(jnp.asarray(theta))
 
     def iou(self, theta, soft: bool = False) -> list[float]:
         """IoU of each target with the simulation at ``theta``, a report, not a loss: of the
@@ -390,6 +392,16 @@ class Joint(_Objective):
 
     def values(self, theta) -> dict:
         return self.parameters.physical(theta)
+
+
+def simulate_at(scene: sc.Scene, values: dict, time_s: float, **problem_options) -> solid.Bodies:
+    """The scene's bodies at ``time_s`` (s) with the named free parameters at ``values`` (physical
+    units), rolled out as a ``Problem`` of the scene would (its step and checkpoints, so that a fit
+    of the same scene and time shares the compilation): how a synthetic target is made.
+    ``problem_options`` go to ``Problem`` (``dt``, ``chunk``, ``checkpoint``)."""
+    start = Target(time_s, 0, "sdf", np.asarray(scene.state.bodies.phi[0]))  # needs a target; unused
+    p = Problem(scene, list(values), [start], **problem_options)
+    return p.simulate(jnp.asarray(p.parameters.theta(values)))[-1]
 
 
 def _segments(state, params, config, plan):

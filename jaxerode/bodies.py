@@ -524,9 +524,7 @@ def advance_surfaces(bodies: Bodies, speed, dt, settings: BodySettings, velocity
     sub = dt / n.astype(bodies.phi.dtype)
 
     def one(p, s, v, h):
-        return levelset.rk3(
-            lambda q, h, s, v: levelset.motion_rate(q, h, s, v, settings.scheme), p, sub, h, s, v
-        )
+        return levelset.rk3(lambda q: levelset.motion_rate(q, h, s, v, settings.scheme), p, sub)
 
     def body(phi, i):
         def go(p):

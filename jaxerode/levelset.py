@@ -157,11 +157,18 @@ def rk3(rate_fn, phi, dt, *args):
 
     Written in increment form (``phi + dt (k1 + k2 + 4 k3) / 6``, the same scheme), so that where the
     rate is zero ``phi`` is returned bit for bit: a region that does not move does not drift.
-    Traced arrays the rate depends on go in ``args`` (``rate_fn`` may close over traced floats,
-    not over traced integers or booleans); derivatives reach them.
+    ``rate_fn`` may close over traced arrays or take them in ``args``; derivatives reach both.
     """
-    fn, consts = jax.closure_convert(rate_fn, phi, *args)
-    return _rk3(fn, phi, dt, *args, *consts)
+    # Every value the rate closes over becomes an explicit input of the derivative rule, so that
+    # no tracer leaks into it. (jax.closure_convert hoists only float tracers: a closed-over
+    # boolean mask leaked under jax.jacfwd.)
+    closed = jax.make_jaxpr(rate_fn)(phi, *args)
+    n_args = len(args)
+
+    def fn(p, *rest):
+        return jax.core.eval_jaxpr(closed.jaxpr, rest[n_args:], p, *rest[:n_args])[0]
+
+    return _rk3(fn, phi, dt, *args, *closed.consts)
 
 
 def _stages_unrolled(fn, phi, dt, *consts):
@@ -269,11 +276,11 @@ def advance(
     n = substep_count(rate, dt, cfl, max_substeps)
     sub = dt / n.astype(phi.dtype)
 
-    def rhs(p, spacing, speed, velocity):
+    def rhs(p):
         return motion_rate(p, spacing, speed, velocity, scheme)
 
     def body(p, i):
-        p = jax.lax.cond(i < n, lambda q: rk3(rhs, q, sub, spacing, speed, velocity), lambda q: q, p)
+        p = jax.lax.cond(i < n, lambda q: rk3(rhs, q, sub), lambda q: q, p)
         return p, None
 
     phi, _ = jax.lax.scan(body, phi, jnp.arange(max_substeps, dtype=jnp.int32))
@@ -338,14 +345,14 @@ def reinitialise(phi0, spacing, iterations: int = 20, scheme: str = "weno5", dta
     near = _neighbour_sign_change(phi0)
     dist = _interface_distance(phi0, spacing)
 
-    def rhs(p, spacing, h, sign, near, dist):
+    def rhs(p):
         derivs = [one_sided(p, a, spacing[a], scheme) for a in range(p.ndim)]
         far = -sign * (godunov_norm(derivs, sign) - 1.0)
         fix = -(sign * jnp.abs(p) - dist) / h
         return jnp.where(near, fix, far)
 
     def body(p, _):
-        return rk3(rhs, p, tau, spacing, h, sign, near, dist), None
+        return rk3(rhs, p, tau), None
 
     phi, _ = jax.lax.scan(body, phi0, None, length=iterations)
     return phi

@@ -12,7 +12,7 @@ import optimistix as optx
 import pytest
 
 from fitting import losses, scenes, solve
-from fitting.problem import Joint, Problem
+from fitting.problem import Joint, Problem, simulate_at
 from fitting.targets import Camera, Target
 
 
@@ -28,8 +28,7 @@ def _tank():
 
 def _synthetic(scene, free_truth, time, kind="sdf", camera=None):
     """The body's shape at ``time`` simulated at the true values: an SDF target (or a silhouette)."""
-    p = Problem(scene, list(free_truth), [Target(time, 0, "sdf", np.asarray(scene.state.bodies.phi[0]))])
-    bodies = p.jitted_simulate(p.parameters.theta(free_truth))[-1]
+    bodies = simulate_at(scene, free_truth, time)
     if kind == "sdf":
         return Target(time, 0, "sdf", np.asarray(bodies.phi[0]))
     mask = losses.silhouette(bodies, 0, camera, float(np.min(np.asarray(scene.state.bodies.spacing[0]))))

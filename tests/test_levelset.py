@@ -213,8 +213,8 @@ def test_gradients_through_motion_and_reinit():
 def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
     """``rk3`` runs its stages unrolled and differentiates a scan of them: the value is the
     unrolled arithmetic bit for bit, and forward and reverse derivatives (with respect to the
-    field and a speed passed as an argument, next to a boolean mask) equal autodiff of the
-    unrolled stages."""
+    field and a speed passed as an argument, next to a boolean mask, or closed over in a scan
+    under jacfwd) equal autodiff of the unrolled stages."""
     n, h, dt = 16, 1.0 / 16, 0.01
     x = _cells((n, n), h)
     phi0 = jnp.sqrt((x[..., 0] - 0.45) ** 2 + (x[..., 1] - 0.55) ** 2) - 0.3
@@ -246,3 +246,21 @@ def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
     refs = jax.jit(jax.grad(lambda q, s: jnp.sum(weight * unrolled(q, s)), argnums=(0, 1)))(phi0, speed0)
     for g, r in zip(grads, refs):
         np.testing.assert_allclose(g, r, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(r))))
+
+    # the same rate closing over the speed and over a mask made inside the trace, in a scan,
+    # under jacfwd (a closed-over boolean once leaked into the derivative rule there)
+    def closing(q, s):
+        m = q > -1.0  # all true: the same rate as ``stepped``'s
+
+        def body(p, _):
+            return ls.rk3(lambda r: jnp.where(m & mask, 0.5, 1.0) * ls.motion_rate(r, sp, s), p, dt), None
+
+        return jax.lax.scan(body, q, None, length=2)[0]
+
+    def twice(q, s):
+        return unrolled(unrolled(q, s), s)
+
+    probe = jnp.cos(2.0 * x[..., 1])
+    jac = jax.jit(jax.jacfwd(lambda c, q: jnp.sum(probe * closing(q, c * speed0))))(1.0, phi0)
+    jac_ref = jax.jit(jax.jacfwd(lambda c, q: jnp.sum(probe * twice(q, c * speed0))))(1.0, phi0)
+    np.testing.assert_allclose(jac, jac_ref, rtol=1e-12)

@@ -23,7 +23,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from fitting import losses
-from fitting.problem import Problem
+from fitting.problem import simulate_at
 from fitting.targets import Target
 
 
@@ -46,10 +46,7 @@ def progress(it: int, loss: float, values: dict) -> None:
 
 def synthetic_sdf(scene, truth: dict, time_s: float) -> Target:
     """The body's signed distance at ``time_s`` simulated with the free parameters at ``truth``."""
-    phi0 = np.asarray(scene.state.bodies.phi[0])
-    p = Problem(scene, list(truth), [Target(time_s, 0, "sdf", phi0)])
-    bodies = p.jitted_simulate(p.parameters.theta(truth))[-1]
-    return Target(time_s, 0, "sdf", np.asarray(bodies.phi[0]))
+    return Target(time_s, 0, "sdf", np.asarray(simulate_at(scene, truth, time_s).phi[0]))
 
 
 def body_mask(phi) -> np.ndarray:
