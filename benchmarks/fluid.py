@@ -22,7 +22,11 @@ Cases (``--list`` prints them):
 * ``smoke2d_128_mc``, ``smoke2d_256_mc``, ``smoke3d_64_mc``: jaxerode's default MacCormack advection.
 * ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
   respect to all Params and the initial smoke field) over the time of the same 10 steps forward
-  (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs.
+  (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs. The rollout
+  is checkpointed as ``jaxerode.rollout`` does by default (chunks of sqrt(10) steps, recomputed on
+  the way back); ``grad_over_forward_no_checkpoint`` is the same gradient with
+  ``checkpoint="none"`` (nothing recomputed), timed alongside, and ``no_checkpoint_max_rel_diff``
+  how far the two gradients differ (largest difference over largest entry, per leaf).
 * ``grad_128_mc``: the same with MacCormack advection.
 
 The peer is PhiFlow 3 (``pip install phiflow==3.4.0``, the ``bench`` extra) on its JAX backend:
@@ -57,6 +61,7 @@ machine's load when the case started), ``machine``; PhiFlow's values carry a ``p
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import os
@@ -260,15 +265,17 @@ def run_jaxerode_grad(spec, args) -> dict:
     cfg, params, state = jaxerode_setup(spec)
     n = GRAD_STEPS
 
-    def forward(p, s):
-        return je.rollout(s, p, cfg, n)
+    def forward(p, s, checkpoint="chunk"):
+        return je.rollout(s, p, cfg, n, checkpoint=checkpoint)
 
-    def loss(p, smoke0, s):
+    def loss(p, smoke0, s, checkpoint="chunk"):
         s = eqx.tree_at(lambda st: st.scalars, s, {**s.scalars, "smoke": smoke0})
-        return jnp.sum(forward(p, s).scalars["smoke"])
+        return jnp.sum(forward(p, s, checkpoint).scalars["smoke"])
 
     fwd = jax.jit(forward)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    # The same gradient with nothing recomputed (rollout's checkpoint="none"), timed alongside.
+    grad_kept = jax.jit(jax.grad(functools.partial(loss, checkpoint="none"), argnums=(0, 1)))
     t0 = time.perf_counter()
     s = jax.block_until_ready(fwd(params, state))
     fwd_compile = time.perf_counter() - t0
@@ -279,7 +286,8 @@ def run_jaxerode_grad(spec, args) -> dict:
     t0 = time.perf_counter()
     g = jax.block_until_ready(grad(params, smoke0, s0))
     grad_compile = time.perf_counter() - t0
-    f_times, g_times = [], []
+    g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
+    f_times, g_times, k_times = [], [], []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
         s1 = jax.block_until_ready(fwd(params, s0))
@@ -287,12 +295,22 @@ def run_jaxerode_grad(spec, args) -> dict:
         t0 = time.perf_counter()
         g = jax.block_until_ready(grad(params, smoke0, s0))
         g_times.append((time.perf_counter() - t0) * 1e3)
-    f_ms, g_ms = statistics.median(f_times), statistics.median(g_times)
+        t0 = time.perf_counter()
+        g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
+        k_times.append((time.perf_counter() - t0) * 1e3)
+    f_ms, g_ms, k_ms = statistics.median(f_times), statistics.median(g_times), statistics.median(k_times)
+    kept_diff = max(
+        float(jnp.max(jnp.abs(a - b)) / jnp.maximum(jnp.max(jnp.abs(b)), 1e-30))
+        for a, b in zip(jax.tree.leaves(g_kept), jax.tree.leaves(g))
+    )
     g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
     out = {
         "forward_ms": round(f_ms, 2),
         "grad_ms": round(g_ms, 2),
         "grad_over_forward": round(g_ms / f_ms, 3),
+        "grad_ms_no_checkpoint": round(k_ms, 2),
+        "grad_over_forward_no_checkpoint": round(k_ms / f_ms, 3),
+        "no_checkpoint_max_rel_diff": kept_diff,
         "ms_per_step": round(f_ms / n, 3),
         "grad_steps": n,
         "repeats": args.repeats,

@@ -23,6 +23,7 @@ import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import scene as sc
 from jaxerode import simulate
+from jaxerode.world import CHECKPOINTS
 
 from . import losses
 from .free import Parameters, parameters
@@ -109,7 +110,7 @@ class Problem(_Objective):
         band: narrow band of the SDF residual, in body cells.
         width: smoothing width of occupancies and silhouettes, in body cells.
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``).
-        checkpoint: ``"chunk"``, ``"step"`` (see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
+        checkpoint: ``"chunk"``, ``"step"``, ``"none"`` (see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
             where a chunk's intermediates would pass ``AUTO_STEP_BYTES`` (at an estimated 3 KiB per
             fluid and body cell and step in float64).
         dt: the step (s); default ``fixed_dt(scene)``.
@@ -156,8 +157,8 @@ class Problem(_Objective):
         self.residual = residual
         self.band, self.width, self.samples = float(band), float(width), int(samples)
         self.chunk = chunk
-        if checkpoint not in ("auto", "chunk", "step"):
-            raise ValueError(f"checkpoint must be 'auto', 'chunk' or 'step', got {checkpoint!r}")
+        if checkpoint not in ("auto", *CHECKPOINTS):
+            raise ValueError(f"checkpoint must be 'auto', 'chunk', 'step' or 'none', got {checkpoint!r}")
         self.checkpoint = checkpoint
         names = self.parameters.names
         for r in regularisers:

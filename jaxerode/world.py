@@ -628,6 +628,9 @@ def make_step(config: Config):
     return jax.jit(functools.partial(step, config=config))
 
 
+CHECKPOINTS = ("chunk", "step", "none")
+
+
 def rollout(
     state: State,
     params: Params,
@@ -643,16 +646,18 @@ def rollout(
     (``jax.checkpoint``). With ``checkpoint="chunk"`` the recomputed chunk holds every intermediate
     of its steps at once (fastest where a step's intermediates are small); with ``"step"`` each step
     is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
-    intermediates of a single step (for large grids: a 3D step at 32^3 holds 107 MB). Works under
-    ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the stacked
-    observations after every step.
+    intermediates of a single step (for large grids: a 3D step at 32^3 holds 107 MB). With
+    ``"none"`` nothing is recomputed: reverse mode keeps every step's intermediates (memory grows
+    with ``n_steps``; ``chunk`` is ignored), the fastest choice for short rollouts on small grids.
+    Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the
+    stacked observations after every step.
 
     Returns ``state`` or ``(state, observations)``.
     """
     if n_steps < 0:
         raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
-    if checkpoint not in ("chunk", "step"):
-        raise ValueError(f"rollout: checkpoint must be 'chunk' or 'step', got {checkpoint!r}")
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"rollout: checkpoint must be 'chunk', 'step' or 'none', got {checkpoint!r}")
     chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
     obs_fn = observe if observe is not None else (lambda s: None)
     advance = functools.partial(step, config=config)
@@ -662,6 +667,10 @@ def rollout(
     def one(s, _):
         s = advance(s, params)
         return s, obs_fn(s)
+
+    if checkpoint == "none":
+        state, obs = jax.lax.scan(one, state, None, length=n_steps)
+        return state if observe is None else (state, obs)
 
     # Nothing inside a chunk is saved: keeping the linear solves' results does not spare their
     # recomputation (lineax's derivative rule reads the solution it computed itself), and at

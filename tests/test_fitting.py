@@ -277,7 +277,7 @@ def test_stops_and_errors():
         Problem(scene, ["erosion.kk"], [target])
     with pytest.raises(ValueError, match="log transform needs a positive start"):
         Problem(scene, {"erosion.k": -1.0}, [target])
-    with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk' or 'step', got 'all'"):
+    with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk', 'step' or 'none', got 'all'"):
         Problem(scene, ["erosion.k"], [target], checkpoint="all")
     # the small flume keeps a chunk's intermediates; a 3D flume at 64^3 checkpoints every step
     assert Problem(scene, ["erosion.k"], [target])._mode(5) == "chunk"

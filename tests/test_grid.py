@@ -179,6 +179,10 @@ def test_rollout_equals_repeated_steps_and_observes_every_step():
     assert int(out.step) == 7 and int(out.pressure_iterations) > 0
     assert float(out.pressure_residual) <= cfg.pressure.rtol
     assert np.all(np.asarray(out.nan_step) == -1)
+    kept_rollout = jax.jit(lambda s: je.rollout(s, params, cfg, 7, observe=lambda s: s.t, checkpoint="none"))
+    kept, obs = kept_rollout(state)
+    np.testing.assert_allclose(kept.scalars["smoke"], ref.scalars["smoke"], atol=1e-12)
+    np.testing.assert_allclose(obs, 0.02 * np.arange(1, 8), atol=1e-12)
 
 
 def test_nan_step_names_the_first_bad_step():
