@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 import resource
+import subprocess
 import sys
 
 
@@ -24,6 +25,21 @@ def load_avg() -> float | None:
         return round(os.getloadavg()[0], 2)
     except OSError:
         return None
+
+
+def code_version() -> str | None:
+    """The checkout's commit (short hash, ``+dirty`` with uncommitted changes), or None outside git."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        run = lambda *cmd: subprocess.run(
+            ["git", "-C", here, *cmd], check=False, capture_output=True, text=True
+        )
+        rev, dirty = run("rev-parse", "--short", "HEAD"), run("status", "--porcelain")
+    except OSError:
+        return None
+    if rev.returncode:
+        return None
+    return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 def machine() -> dict:

@@ -23,10 +23,11 @@ Cases (``--list`` prints them):
 * ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
   respect to all Params and the initial smoke field) over the time of the same 10 steps forward
   (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs. The rollout
-  is checkpointed as ``jaxerode.rollout`` does by default (chunks of sqrt(10) steps, recomputed on
-  the way back); ``grad_over_forward_no_checkpoint`` is the same gradient with
-  ``checkpoint="none"`` (nothing recomputed), timed alongside, and ``no_checkpoint_max_rel_diff``
-  how far the two gradients differ (largest difference over largest entry, per leaf).
+  is checkpointed as ``jaxerode.rollout`` does by default (chunks of 3 + 3 + 3 + 1 steps,
+  recomputed on the way back); ``grad_over_forward_no_checkpoint`` is the same gradient with
+  ``checkpoint="none"`` (no step recomputed), timed alongside in alternating order (its compilation
+  in ``first_call_no_checkpoint_s``), and ``no_checkpoint_max_rel_diff`` how far the two gradients
+  differ (largest difference over largest entry, per leaf). The case's ``peak_rss_mb`` covers both.
 * ``grad_128_mc``: the same with MacCormack advection.
 
 The peer is PhiFlow 3 (``pip install phiflow==3.4.0``, the ``bench`` extra) on its JAX backend:
@@ -71,6 +72,9 @@ import statistics
 import subprocess
 import sys
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import code_version  # noqa: E402
 
 RESULT_TAG = "@@fluid-bench-result "
 
@@ -286,24 +290,29 @@ def run_jaxerode_grad(spec, args) -> dict:
     t0 = time.perf_counter()
     g = jax.block_until_ready(grad(params, smoke0, s0))
     grad_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
     g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
+    kept_compile = time.perf_counter() - t0
     f_times, g_times, k_times = [], [], []
-    for _ in range(args.repeats):
+    for i in range(args.repeats):
         t0 = time.perf_counter()
         s1 = jax.block_until_ready(fwd(params, s0))
         f_times.append((time.perf_counter() - t0) * 1e3)
-        t0 = time.perf_counter()
-        g = jax.block_until_ready(grad(params, smoke0, s0))
-        g_times.append((time.perf_counter() - t0) * 1e3)
-        t0 = time.perf_counter()
-        g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
-        k_times.append((time.perf_counter() - t0) * 1e3)
+        # The two gradients in alternating order, so that neither always follows the other.
+        for which in ("default", "kept") if i % 2 == 0 else ("kept", "default"):
+            t0 = time.perf_counter()
+            if which == "default":
+                g = jax.block_until_ready(grad(params, smoke0, s0))
+                g_times.append((time.perf_counter() - t0) * 1e3)
+            else:
+                g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
+                k_times.append((time.perf_counter() - t0) * 1e3)
     f_ms, g_ms, k_ms = statistics.median(f_times), statistics.median(g_times), statistics.median(k_times)
     kept_diff = max(
         float(jnp.max(jnp.abs(a - b)) / jnp.maximum(jnp.max(jnp.abs(b)), 1e-30))
         for a, b in zip(jax.tree.leaves(g_kept), jax.tree.leaves(g))
     )
-    g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
+    g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves((g, g_kept)))
     out = {
         "forward_ms": round(f_ms, 2),
         "grad_ms": round(g_ms, 2),
@@ -316,6 +325,7 @@ def run_jaxerode_grad(spec, args) -> dict:
         "repeats": args.repeats,
         "warmup_steps": max(1, -(-args.warmup // n)) * n,
         "first_call_s": round(fwd_compile + grad_compile, 2),
+        "first_call_no_checkpoint_s": round(kept_compile, 2),
         "dtype": str(s1.pressure.dtype),
         "grad_finite": g_finite,
         "d_loss_d_buoyancy": float(g[0].buoyancy_density),
@@ -660,6 +670,7 @@ def main(argv=None) -> int:
                 row["peer_over_jaxerode"] = round(row["peer_ms_per_step"] / value, 2)
         row["meets_target"] = value is not None and value < spec["target"]
         row["pressure_rtol"] = RTOL
+        row["code"] = code_version()
         row["machine"] = machine
         print(json.dumps(row), flush=True)
     log(f"[{time.perf_counter() - t_start:6.1f} s] done")

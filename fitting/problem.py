@@ -3,7 +3,8 @@ rollout and residuals between them.
 
 The rollout is ``jaxerode.rollout`` from the scene's initial state with a fixed step ``dt``, one
 segment per target time, each checkpointed every ``chunk`` steps: reverse-mode memory grows with
-``steps / chunk + chunk`` states rather than ``steps``. It runs under ``jax.jvp`` (forward mode,
+``steps / chunk + chunk`` states rather than ``steps`` (unless ``checkpoint="none"`` keeps every
+step). It runs under ``jax.jvp`` (forward mode,
 what Gauss-Newton and Levenberg-Marquardt linearise with by default) and ``jax.grad`` (reverse
 mode, for maps with many entries). Everything here is the differentiated inner loop; topology
 changes are not part of it.
@@ -109,8 +110,9 @@ class Problem(_Objective):
             residual). Silhouette targets always use the silhouette residual.
         band: narrow band of the SDF residual, in body cells.
         width: smoothing width of occupancies and silhouettes, in body cells.
-        chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``).
-        checkpoint: ``"chunk"``, ``"step"``, ``"none"`` (see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
+        chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``; unused with ``"none"``).
+        checkpoint: ``"chunk"``, ``"step"``, ``"none"`` (no step recomputed, reverse-mode memory
+            growing with the steps; see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
             where a chunk's intermediates would pass ``AUTO_STEP_BYTES`` (at an estimated 3 KiB per
             fluid and body cell and step in float64).
         dt: the step (s); default ``fixed_dt(scene)``.
@@ -158,7 +160,8 @@ class Problem(_Objective):
         self.band, self.width, self.samples = float(band), float(width), int(samples)
         self.chunk = chunk
         if checkpoint not in ("auto", *CHECKPOINTS):
-            raise ValueError(f"checkpoint must be 'auto', 'chunk', 'step' or 'none', got {checkpoint!r}")
+            *others, last = (repr(c) for c in ("auto", *CHECKPOINTS))
+            raise ValueError(f"checkpoint must be {', '.join(others)} or {last}, got {checkpoint!r}")
         self.checkpoint = checkpoint
         names = self.parameters.names
         for r in regularisers:
@@ -210,7 +213,9 @@ class Problem(_Objective):
         for n in self.steps:
             seg = n - done
             chunk = min(self.chunk or _chunk(seg), seg) if seg else 0
-            plan.append((seg, chunk, self._mode(chunk) if seg else "chunk"))
+            mode = self._mode(chunk) if seg else "chunk"
+            # The chunk means nothing without checkpoints; 0 lets such problems share a rollout.
+            plan.append((seg, 0 if mode == "none" else chunk, mode))
             done = n
         return tuple(plan)
 

@@ -631,6 +631,12 @@ def make_step(config: Config):
 CHECKPOINTS = ("chunk", "step", "none")
 
 
+def _choices(names) -> str:
+    """``'a', 'b' or 'c'``: the names for an error message."""
+    quoted = [repr(n) for n in names]
+    return ", ".join(quoted[:-1]) + f" or {quoted[-1]}"
+
+
 def rollout(
     state: State,
     params: Params,
@@ -647,8 +653,10 @@ def rollout(
     of its steps at once (fastest where a step's intermediates are small); with ``"step"`` each step
     is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
     intermediates of a single step (for large grids: a 3D step at 32^3 holds 107 MB). With
-    ``"none"`` nothing is recomputed: reverse mode keeps every step's intermediates (memory grows
+    ``"none"`` no step is recomputed: reverse mode keeps every step's intermediates (memory grows
     with ``n_steps``; ``chunk`` is ignored), the fastest choice for short rollouts on small grids.
+    (A step's own checkpoints, around the interpolation's hat weights and the level set's
+    Runge-Kutta stages, recompute in every mode.)
     Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the
     stacked observations after every step.
 
@@ -657,7 +665,7 @@ def rollout(
     if n_steps < 0:
         raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
     if checkpoint not in CHECKPOINTS:
-        raise ValueError(f"rollout: checkpoint must be 'chunk', 'step' or 'none', got {checkpoint!r}")
+        raise ValueError(f"rollout: checkpoint must be {_choices(CHECKPOINTS)}, got {checkpoint!r}")
     chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
     obs_fn = observe if observe is not None else (lambda s: None)
     advance = functools.partial(step, config=config)
@@ -691,5 +699,7 @@ def rollout(
         outs.append(obs)
     if observe is None:
         return state
+    if not outs:  # no steps: the empty stack of observations
+        return state, jax.lax.scan(one, state, None, length=0)[1]
     obs = jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
     return state, obs

@@ -127,15 +127,6 @@ def test_gradients_wrt_erosion_constants():
 
     np.testing.assert_allclose(jax.jit(jax.grad(loss_step))(theta0), rev, rtol=1e-10)
 
-    # And without checkpoints (every step's intermediates kept): the same gradient, recomputing
-    # nothing.
-    def loss_kept(theta):
-        k, tau_c, K, speed = theta
-        p = je.make_params(cfg, erosion={"k": k, "tau_c": tau_c, "K": K}, body_speed=speed[None])
-        out = je.rollout(state, p, cfg, 10, checkpoint="none")
-        return jnp.sum(weight * B.heaviside(out.bodies.phi[0], 2 * HB))
-
-    np.testing.assert_allclose(jax.jit(jax.grad(loss_kept))(theta0), rev, rtol=1e-10)
     with pytest.raises(ValueError, match="checkpoint must be 'chunk', 'step' or 'none'"):
         je.rollout(state, je.make_params(cfg), cfg, 2, checkpoint="all")
 

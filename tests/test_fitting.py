@@ -281,6 +281,8 @@ def test_stops_and_errors():
         Problem(scene, ["erosion.k"], [target], checkpoint="all")
     # the small flume keeps a chunk's intermediates; a 3D flume at 64^3 checkpoints every step
     assert Problem(scene, ["erosion.k"], [target])._mode(5) == "chunk"
+    kept = Problem(scene, ["erosion.k"], [target], checkpoint="none", chunk=7)
+    assert [(mode, chunk) for _, chunk, mode in kept._plan] == [("none", 0)]
     big = scenes.parse(scenes.flume3d(1000))
     big_target = Target(big.dt, 0, "sdf", np.asarray(big.state.bodies.phi[0]))
     assert Problem(big, ["erosion.k"], [big_target])._mode(25) == "step"

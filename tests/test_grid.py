@@ -3,6 +3,7 @@
 import inspect
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -183,6 +184,51 @@ def test_rollout_equals_repeated_steps_and_observes_every_step():
     kept, obs = kept_rollout(state)
     np.testing.assert_allclose(kept.scalars["smoke"], ref.scalars["smoke"], atol=1e-12)
     np.testing.assert_allclose(obs, 0.02 * np.arange(1, 8), atol=1e-12)
+    # No steps: the state back and an empty stack of observations, in every mode.
+    for mode in ("chunk", "none"):
+        same, none_seen = je.rollout(state, params, cfg, 0, observe=lambda s: s.t, checkpoint=mode)
+        assert none_seen.shape == (0,) and float(same.t) == float(state.t)
+
+
+def _remat_count(f, *args) -> int:
+    """How many checkpoints (``remat``) the jaxpr of ``f`` holds, nested ones included."""
+
+    def count(jaxpr):
+        n = 0
+        for eqn in jaxpr.eqns:
+            n += eqn.primitive.name.startswith("remat") or eqn.primitive.name == "checkpoint"
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                n += count(sub)
+        return n
+
+    return count(jax.make_jaxpr(f)(*args).jaxpr)
+
+
+def test_rollout_checkpoint_modes_recompute_what_they_say():
+    """``"none"`` adds no checkpoint to those inside a step; ``"chunk"`` adds the chunks' and
+    ``"step"`` one around every step as well. Counted in the rollouts' jaxprs (a scan's body is
+    the step's own jaxpr), so nothing is compiled."""
+    g = je.Grid((8, 8), 1.0 / 8)
+    cfg = je.Config(g, scalars=(je.ScalarField("smoke"),), buoyancy_density="smoke")
+    params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0)
+    state = je.make_state(cfg, scalars={"smoke": jnp.ones(g.shape)}, dt=0.02)
+    one = _remat_count(lambda s: je.step(s, params, cfg), state)
+    counts = {
+        mode: _remat_count(lambda s, mode=mode: je.rollout(s, params, cfg, 4, 2, checkpoint=mode), state)
+        for mode in ("none", "chunk", "step")
+    }
+    assert one > 0  # the interpolation's own checkpoint
+    assert counts == {"none": one, "chunk": one + 1, "step": one + 2}, (counts, one)
+
+    # Whatever is recomputed, the gradient is the same (float64, to roundoff).
+    def loss(p, mode):
+        out = je.rollout(state, p, cfg, 4, 2, checkpoint=mode)
+        return jnp.sum(out.scalars["smoke"] * g.cell_centres()[..., 1])
+
+    grads = {m: jax.jit(jax.grad(loss), static_argnums=1)(params, m) for m in ("none", "chunk")}
+    assert abs(float(grads["chunk"].buoyancy_density)) > 0
+    for a, b in zip(jax.tree.leaves(grads["none"]), jax.tree.leaves(grads["chunk"])):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
 
 
 def test_nan_step_names_the_first_bad_step():
