@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import json
 import os
 import platform
 import resource
@@ -27,6 +29,7 @@ def load_avg() -> float | None:
         return None
 
 
+@functools.cache
 def code_version() -> str | None:
     """The checkout's commit (short hash, ``+dirty`` with uncommitted changes), or None outside git."""
     here = os.path.dirname(os.path.abspath(__file__))
@@ -59,3 +62,9 @@ def machine() -> dict:
         "platform": platform.platform(),
         "jax": jax.__version__,
     }
+
+
+def emit(row: dict, machine_info: dict) -> None:
+    """Print one result line on stdout: ``row`` with the checkout's commit (``code``) and the
+    machine's description added."""
+    print(json.dumps({**row, "code": code_version(), "machine": machine_info}), flush=True)

@@ -53,7 +53,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))  # the repository root holds the fitting package
 
-from common import load_avg, log, machine, peak_rss_mb
+from common import emit, load_avg, log, machine, peak_rss_mb
 
 CASES = ("erosion", "arrhenius", "settling", "gradient_cost", "long_rollout_memory")
 QUICK = ("erosion", "arrhenius", "settling", "gradient_cost")
@@ -386,8 +386,7 @@ def main(argv=None) -> int:
             row["load_avg_1min_after"] = load_avg()
             if case != "long_rollout_memory":
                 row["peak_rss_mb"] = round(peak_rss_mb(), 1)  # this process so far
-            row["machine"] = info
-            print(json.dumps(row), flush=True)
+            emit(row, info)
             log(f"  done in {row['case_wall_s']} s")
     log(f"[fitting bench] all done in {time.perf_counter() - t_all:.0f} s")
     return 1 if failed else 0

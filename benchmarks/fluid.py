@@ -74,7 +74,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import code_version  # noqa: E402
+from common import emit, load_avg, log  # noqa: E402
 
 RESULT_TAG = "@@fluid-bench-result "
 
@@ -118,10 +118,6 @@ CASES = {
 }
 
 
-def log(*args):
-    print(*args, file=sys.stderr, flush=True)
-
-
 def peak_rss_mb() -> float:
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
     return round(kb / (1024.0 if sys.platform != "darwin" else 1024.0**2), 1)
@@ -155,13 +151,6 @@ def machine_info() -> dict:
     if hasattr(os, "sched_getaffinity"):
         info["cores_usable"] = len(os.sched_getaffinity(0))
     return info
-
-
-def load_avg() -> float | None:
-    try:
-        return round(os.getloadavg()[0], 2)
-    except OSError:
-        return None
 
 
 def source_mask(n: int, ndim: int):
@@ -670,9 +659,7 @@ def main(argv=None) -> int:
                 row["peer_over_jaxerode"] = round(row["peer_ms_per_step"] / value, 2)
         row["meets_target"] = value is not None and value < spec["target"]
         row["pressure_rtol"] = RTOL
-        row["code"] = code_version()
-        row["machine"] = machine
-        print(json.dumps(row), flush=True)
+        emit(row, machine)
     log(f"[{time.perf_counter() - t_start:6.1f} s] done")
     return 0
 

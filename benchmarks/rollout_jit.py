@@ -19,7 +19,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -29,7 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-from common import load_avg, log, machine
+from common import emit, load_avg, log, machine
 
 
 def main(argv=None) -> int:
@@ -89,8 +88,7 @@ def main(argv=None) -> int:
             row[f"ms_{k}"] = round(statistics.median(ts), 2)
             row[f"ms_{k}_min"] = round(min(ts), 2)
         row["load_avg_1min_after"] = load_avg()
-        row["machine"] = info
-        print(json.dumps(row), flush=True)
+        emit(row, info)
         log(f"  {name}: inlined {row['ms_inlined']} ms, nested jit {row['ms_nested_jit']} ms")
     return 0
 

@@ -24,7 +24,7 @@ import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import scene as sc
 from jaxerode import simulate
-from jaxerode.world import CHECKPOINTS
+from jaxerode.world import CHECKPOINTS, choices
 
 from . import losses
 from .free import Parameters, parameters
@@ -160,8 +160,7 @@ class Problem(_Objective):
         self.band, self.width, self.samples = float(band), float(width), int(samples)
         self.chunk = chunk
         if checkpoint not in ("auto", *CHECKPOINTS):
-            *others, last = (repr(c) for c in ("auto", *CHECKPOINTS))
-            raise ValueError(f"checkpoint must be {', '.join(others)} or {last}, got {checkpoint!r}")
+            raise ValueError(f"checkpoint must be {choices(('auto', *CHECKPOINTS))}, got {checkpoint!r}")
         self.checkpoint = checkpoint
         names = self.parameters.names
         for r in regularisers:

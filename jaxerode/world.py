@@ -631,8 +631,8 @@ def make_step(config: Config):
 CHECKPOINTS = ("chunk", "step", "none")
 
 
-def _choices(names) -> str:
-    """``'a', 'b' or 'c'``: the names for an error message."""
+def choices(names) -> str:
+    """``'a', 'b' or 'c'``: the allowed names, for an error message."""
     quoted = [repr(n) for n in names]
     return ", ".join(quoted[:-1]) + f" or {quoted[-1]}"
 
@@ -665,7 +665,7 @@ def rollout(
     if n_steps < 0:
         raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
     if checkpoint not in CHECKPOINTS:
-        raise ValueError(f"rollout: checkpoint must be {_choices(CHECKPOINTS)}, got {checkpoint!r}")
+        raise ValueError(f"rollout: checkpoint must be {choices(CHECKPOINTS)}, got {checkpoint!r}")
     chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
     obs_fn = observe if observe is not None else (lambda s: None)
     advance = functools.partial(step, config=config)
@@ -676,7 +676,8 @@ def rollout(
         s = advance(s, params)
         return s, obs_fn(s)
 
-    if checkpoint == "none":
+    # No steps: nothing to checkpoint, and the scan gives the empty stack of observations.
+    if checkpoint == "none" or n_steps == 0:
         state, obs = jax.lax.scan(one, state, None, length=n_steps)
         return state if observe is None else (state, obs)
 
@@ -699,7 +700,5 @@ def rollout(
         outs.append(obs)
     if observe is None:
         return state
-    if not outs:  # no steps: the empty stack of observations
-        return state, jax.lax.scan(one, state, None, length=0)[1]
     obs = jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
     return state, obs
