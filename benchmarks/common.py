@@ -17,8 +17,9 @@ def log(*args) -> None:
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process (MB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """Peak resident memory of this process (MB, one decimal)."""
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux, bytes on macOS
+    return round(kb / (1024.0 if sys.platform != "darwin" else 1024.0**2), 1)
 
 
 def load_avg() -> float | None:
@@ -46,22 +47,28 @@ def code_version() -> str | None:
 
 
 def machine() -> dict:
-    """CPU model, usable cores, Python, platform and JAX version."""
-    cpu = platform.processor()
+    """CPU model, cores (all and usable), Python, platform and the JAX packages' versions.
+
+    Reads the versions from the installed metadata, so it does not import JAX (a parent process
+    that only launches the cases stays light)."""
+    from importlib import metadata
+
+    cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.lower().startswith("model name"))
     except (OSError, StopIteration):
         pass
-    import jax
-
-    return {
-        "cpu": cpu,
-        "cores_usable": len(os.sched_getaffinity(0)),
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "jax": jax.__version__,
-    }
+    info = {"cpu": cpu, "cores": os.cpu_count()}
+    if hasattr(os, "sched_getaffinity"):
+        info["cores_usable"] = len(os.sched_getaffinity(0))
+    info.update(python=platform.python_version(), platform=platform.platform())
+    for package in ("jax", "jaxlib"):
+        try:
+            info[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    return info
 
 
 def emit(row: dict, machine_info: dict) -> None:

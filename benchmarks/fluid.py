@@ -66,15 +66,13 @@ import functools
 import importlib.util
 import json
 import os
-import platform
-import resource
 import statistics
 import subprocess
 import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import emit, load_avg, log  # noqa: E402
+from common import emit, load_avg, log, machine, peak_rss_mb  # noqa: E402
 
 RESULT_TAG = "@@fluid-bench-result "
 
@@ -116,41 +114,6 @@ CASES = {
     "smoke3d_64_sl": _case("smoke", 64, 3, SL, 40.0, quick=False, peer=True),
     "smoke3d_64_mc": _case("smoke", 64, 3, MC, 40.0, quick=False),
 }
-
-
-def peak_rss_mb() -> float:
-    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
-    return round(kb / (1024.0 if sys.platform != "darwin" else 1024.0**2), 1)
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine_info() -> dict:
-    from importlib import metadata
-
-    info = {
-        "cpu": cpu_model(),
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
-    for package in ("jax", "jaxlib"):
-        try:
-            info[package] = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            pass
-    if hasattr(os, "sched_getaffinity"):
-        info["cores_usable"] = len(os.sched_getaffinity(0))
-    return info
 
 
 def source_mask(n: int, ndim: int):
@@ -638,7 +601,7 @@ def main(argv=None) -> int:
     has_peer = want_peer and peer_available(args.peer_python)
     if want_peer and not has_peer:
         log(f"PhiFlow is not importable by {args.peer_python}: running jaxerode only")
-    machine = machine_info()
+    machine_info = machine()
     t_start = time.perf_counter()
     for name in names:
         spec = CASES[name]
@@ -659,7 +622,7 @@ def main(argv=None) -> int:
                 row["peer_over_jaxerode"] = round(row["peer_ms_per_step"] / value, 2)
         row["meets_target"] = value is not None and value < spec["target"]
         row["pressure_rtol"] = RTOL
-        emit(row, machine)
+        emit(row, machine_info)
     log(f"[{time.perf_counter() - t_start:6.1f} s] done")
     return 0
 

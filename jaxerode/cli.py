@@ -8,11 +8,18 @@
 SCENE is a ``.toml`` file or the name of a built-in scene (default ``plume``). Exit status: 0 on
 success, 2 for a bad scene or command line (one line on stderr, ``jaxerode: error: ...``), 1 when
 the simulation goes unstable (NaN or CFL), 130 when interrupted.
+
+Compiled programs are kept on disk between runs (JAX's persistent compilation cache), so a second
+run, a resumed run or a repeated fit of the same scene skips most of XLA's compilation. The folder
+is ``$JAXERODE_CACHE``, else ``$XDG_CACHE_HOME/jaxerode/xla``, else ``~/.cache/jaxerode/xla``;
+``JAXERODE_CACHE=off`` turns it off. A program that embeds ``main`` and has configured JAX's
+cache itself keeps its own setting.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 PROG = "jaxerode"
@@ -72,6 +79,29 @@ def _plugins() -> list:
     return found
 
 
+def cache_dir(environ=None) -> str | None:
+    """The folder of the on-disk compilation cache for ``environ`` (default ``os.environ``), or
+    None when ``JAXERODE_CACHE`` is ``off`` (or empty)."""
+    env = os.environ if environ is None else environ
+    path = env.get("JAXERODE_CACHE")
+    if path is not None:
+        return None if path.strip().lower() in ("", "off") else os.path.expanduser(path)
+    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxerode", "xla")
+
+
+def _use_compile_cache() -> None:
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:  # the embedding program chose one
+        return
+    path = cache_dir()
+    if path is not None:
+        # JAX checks the folder when it first writes: an unwritable one only costs the cache
+        # (JAX warns), never the run.
+        jax.config.update("jax_compilation_cache_dir", path)
+
+
 def _fail(message: str, status: int) -> int:
     # One line, whatever the message: a shell user or a log reader gets the cause, not a trace.
     print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
@@ -85,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     from .scene import SceneError, builtin_description, builtin_scenes, load_scene
     from .simulate import SimulationError, run
 
+    if args.command not in ("scenes", "check"):
+        _use_compile_cache()
     try:
         if args.command == "scenes":
             for name in builtin_scenes():

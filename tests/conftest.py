@@ -10,4 +10,6 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 _cache = os.environ.get("JAXERODE_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
+# Commands the tests start in a subprocess use the same folder, not the user's cache.
+os.environ.setdefault("JAXERODE_CACHE", os.path.abspath(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

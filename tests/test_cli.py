@@ -320,6 +320,32 @@ def test_bad_scene_in_a_subprocess_has_no_traceback(tmp_path):
     ]
 
 
+def test_compile_cache_folder_from_the_environment():
+    home = os.path.expanduser("~")
+    assert cli.cache_dir({}) == os.path.join(home, ".cache", "jaxerode", "xla")
+    assert cli.cache_dir({"XDG_CACHE_HOME": "/x"}) == os.path.join("/x", "jaxerode", "xla")
+    assert cli.cache_dir({"JAXERODE_CACHE": "~/c", "XDG_CACHE_HOME": "/x"}) == os.path.join(home, "c")
+    assert cli.cache_dir({"JAXERODE_CACHE": "off"}) is None
+    assert cli.cache_dir({"JAXERODE_CACHE": ""}) is None
+
+
+def test_compile_cache_is_written_by_a_run_and_an_embedding_programs_choice_kept(tiny, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    env = {**os.environ, "JAXERODE_CACHE": str(cache)}
+    cmd = [sys.executable, "-m", "jaxerode", "run", tiny, "--out", str(tmp_path / "o"), "--frames", "1"]
+    r = subprocess.run([*cmd, "--quiet"], env=env, capture_output=True, text=True, timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    assert any(files for _, _, files in os.walk(cache))  # the frame loop's compiled program
+    # In this process the test session configured JAX's cache: the command leaves it alone.
+    import jax
+
+    chosen = jax.config.jax_compilation_cache_dir
+    assert chosen
+    monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
+    cli._use_compile_cache()
+    assert jax.config.jax_compilation_cache_dir == chosen
+
+
 def test_check_and_scenes_commands(capsys):
     assert cli.main(["check", "plume"]) == 0
     out = capsys.readouterr().out.splitlines()
