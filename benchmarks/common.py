@@ -32,13 +32,14 @@ def load_avg() -> float | None:
 
 @functools.cache
 def code_version() -> str | None:
-    """The checkout's commit (short hash, ``+dirty`` with uncommitted changes), or None outside git."""
+    """The checkout's commit (short hash, ``+dirty`` with uncommitted changes to tracked files), or
+    None outside git. Untracked files (a results file being written) do not count."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         run = lambda *cmd: subprocess.run(
             ["git", "-C", here, *cmd], check=False, capture_output=True, text=True
         )
-        rev, dirty = run("rev-parse", "--short", "HEAD"), run("status", "--porcelain")
+        rev, dirty = run("rev-parse", "--short", "HEAD"), run("status", "--porcelain", "--untracked-files=no")
     except OSError:
         return None
     if rev.returncode:
