@@ -155,13 +155,11 @@ def test_gradient_wrt_particle_radius():
         )
 
     r0 = jnp.asarray(RADIUS)
-    # One compiled jvp gives the forward-mode derivative and, as its primal, the values the
-    # central differences take (a separately compiled loss would only add compile time).
-    jvp = jax.jit(lambda r: jax.jvp(loss, (r,), (jnp.ones(()),)))
+    f = jax.jit(loss)
     h = 1e-6
-    fd = (jvp(r0 + h)[0] - jvp(r0 - h)[0]) / (2 * h)
+    fd = (f(r0 + h) - f(r0 - h)) / (2 * h)
     rev = jax.jit(jax.grad(loss))(r0)
-    fwd = jvp(r0)[1]
+    fwd = jax.jvp(f, (r0,), (jnp.ones(()),))[1]
     assert abs(float(rev - fd)) <= 1e-4 * abs(float(fd)), (float(rev), float(fd))
     assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (float(fwd), float(fd))
 
