@@ -32,14 +32,17 @@ def load_avg() -> float | None:
 
 @functools.cache
 def code_version() -> str | None:
-    """The checkout's commit (short hash, ``+dirty`` with uncommitted changes to tracked files), or
-    None outside git. Untracked files (a results file being written) do not count."""
+    """The checkout's commit (short hash, ``+dirty`` with uncommitted changes), or None outside
+    git. Changes under ``benchmarks/results/`` (a results file being written) do not count."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         run = lambda *cmd: subprocess.run(
             ["git", "-C", here, *cmd], check=False, capture_output=True, text=True
         )
-        rev, dirty = run("rev-parse", "--short", "HEAD"), run("status", "--porcelain", "--untracked-files=no")
+        rev, dirty = (
+            run("rev-parse", "--short", "HEAD"),
+            run("status", "--porcelain", "--", ":(top)", ":(top,exclude)benchmarks/results"),
+        )
     except OSError:
         return None
     if rev.returncode:

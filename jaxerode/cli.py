@@ -9,11 +9,12 @@ SCENE is a ``.toml`` file or the name of a built-in scene (default ``plume``). E
 success, 2 for a bad scene or command line (one line on stderr, ``jaxerode: error: ...``), 1 when
 the simulation goes unstable (NaN or CFL), 130 when interrupted.
 
-Compiled programs are kept on disk between runs (JAX's persistent compilation cache), so a second
-run, a resumed run or a repeated fit of the same scene skips most of XLA's compilation. The folder
-is ``$JAXERODE_CACHE``, else ``$XDG_CACHE_HOME/jaxerode/xla``, else ``~/.cache/jaxerode/xla``;
-``JAXERODE_CACHE=off`` turns it off. A program that embeds ``main`` and has configured JAX's
-cache itself keeps its own setting.
+Commands other than ``scenes`` and ``check`` keep their compiled programs on disk between runs
+(JAX's persistent compilation cache, for the whole process), so running the same scene again
+reuses its largest compilations. The folder is ``$JAXERODE_CACHE``, else
+``$XDG_CACHE_HOME/jaxerode/xla``, else ``~/.cache/jaxerode/xla``; ``JAXERODE_CACHE=off`` turns it
+off. JAX's own setting (``JAX_COMPILATION_CACHE_DIR``, or ``jax_compilation_cache_dir`` set by a
+program that embeds ``main``) wins, an empty one included.
 """
 
 from __future__ import annotations
@@ -80,20 +81,28 @@ def _plugins() -> list:
 
 
 def cache_dir(environ=None) -> str | None:
-    """The folder of the on-disk compilation cache for ``environ`` (default ``os.environ``), or
-    None when ``JAXERODE_CACHE`` is ``off`` (or empty)."""
+    """The absolute folder of the on-disk compilation cache for ``environ`` (default
+    ``os.environ``), or None when ``JAXERODE_CACHE`` is ``off`` or empty.
+
+    ``JAXERODE_CACHE`` may start with ``~`` and may be relative (to the working directory now); a
+    relative ``XDG_CACHE_HOME`` is ignored, as the XDG specification asks. Surrounding spaces are
+    dropped. ``~`` is the user's home, whatever ``environ`` holds."""
     env = os.environ if environ is None else environ
     path = env.get("JAXERODE_CACHE")
     if path is not None:
-        return None if path.strip().lower() in ("", "off") else os.path.expanduser(path)
-    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        path = path.strip()
+        return None if path.lower() in ("", "off") else os.path.abspath(os.path.expanduser(path))
+    base = os.path.expanduser(env.get("XDG_CACHE_HOME", "").strip())
+    if not os.path.isabs(base):
+        base = os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "jaxerode", "xla")
 
 
 def _use_compile_cache() -> None:
     import jax
 
-    if jax.config.jax_compilation_cache_dir:  # the embedding program chose one
+    # JAX_COMPILATION_CACHE_DIR or the embedding program chose (an empty string: no cache).
+    if jax.config.jax_compilation_cache_dir is not None:
         return
     path = cache_dir()
     if path is not None:
@@ -115,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     from .scene import SceneError, builtin_description, builtin_scenes, load_scene
     from .simulate import SimulationError, run
 
+    # Every command that simulates (run, and plug-ins such as fit) gains from the cache; these two
+    # only compile programs under JAX's one-second threshold for keeping one.
     if args.command not in ("scenes", "check"):
         _use_compile_cache()
     try:

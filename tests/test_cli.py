@@ -320,22 +320,42 @@ def test_bad_scene_in_a_subprocess_has_no_traceback(tmp_path):
     ]
 
 
-def test_compile_cache_folder_from_the_environment():
+def test_compile_cache_folder_from_the_environment(tmp_path, monkeypatch):
     home = os.path.expanduser("~")
     assert cli.cache_dir({}) == os.path.join(home, ".cache", "jaxerode", "xla")
     assert cli.cache_dir({"XDG_CACHE_HOME": "/x"}) == os.path.join("/x", "jaxerode", "xla")
-    assert cli.cache_dir({"JAXERODE_CACHE": "~/c", "XDG_CACHE_HOME": "/x"}) == os.path.join(home, "c")
-    assert cli.cache_dir({"JAXERODE_CACHE": "off"}) is None
-    assert cli.cache_dir({"JAXERODE_CACHE": ""}) is None
+    assert cli.cache_dir({"XDG_CACHE_HOME": "rel"}) == os.path.join(home, ".cache", "jaxerode", "xla")
+    assert cli.cache_dir({"JAXERODE_CACHE": " ~/c ", "XDG_CACHE_HOME": "/x"}) == os.path.join(home, "c")
+    monkeypatch.chdir(tmp_path)
+    assert cli.cache_dir({"JAXERODE_CACHE": "c"}) == str(tmp_path / "c")
+    assert cli.cache_dir({"JAXERODE_CACHE": "OFF"}) is None
+    assert cli.cache_dir({"JAXERODE_CACHE": " "}) is None
 
 
-def test_compile_cache_is_written_by_a_run_and_an_embedding_programs_choice_kept(tiny, tmp_path, monkeypatch):
+def _files(folder):
+    return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, fs in os.walk(folder) for f in fs)
+
+
+def test_compile_cache_is_written_read_back_and_off_and_jaxs_own_setting_kept(tiny, tmp_path, monkeypatch):
     cache = tmp_path / "cache"
-    env = {**os.environ, "JAXERODE_CACHE": str(cache)}
-    cmd = [sys.executable, "-m", "jaxerode", "run", tiny, "--out", str(tmp_path / "o"), "--frames", "1"]
-    r = subprocess.run([*cmd, "--quiet"], env=env, capture_output=True, text=True, timeout=300, check=False)
-    assert r.returncode == 0, r.stderr
-    assert any(files for _, _, files in os.walk(cache))  # the frame loop's compiled program
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAXERODE_CACHE=str(cache))
+
+    def run(out, env):
+        cmd = [sys.executable, "-m", "jaxerode", "run", tiny, "--out", str(tmp_path / out), "--frames", "1"]
+        r = subprocess.run(
+            [*cmd, "--quiet"], env=env, capture_output=True, text=True, timeout=300, check=False
+        )
+        assert r.returncode == 0, r.stderr
+
+    run("o1", env)
+    written = _files(cache)
+    assert written  # the frame loop's compiled program
+    run("o2", env)
+    assert _files(cache) == written  # the second run found its program under the same key
+    home = tmp_path / "home"
+    run("o3", {**env, "JAXERODE_CACHE": "off", "HOME": str(home), "XDG_CACHE_HOME": str(home / "xdg")})
+    assert not home.exists() and _files(cache) == written
     # In this process the test session configured JAX's cache: the command leaves it alone.
     import jax
 
