@@ -212,7 +212,9 @@ def test_gradients_wrt_arrhenius_constants():
             kappa={"acid": 1.0, "gas": 0.0, "temperature": 0.1},
             acid=dict(A=a, B=b, molar_mass=MOLAR, etch=etch, heat=3.0, heat_capacity=1.0, temperature=300.0),
         )
-        out = je.rollout(state, p, cfg, 10, chunk=5)
+        # No checkpoints: a third less to compile than chunks of 5, and this mode's gradient meets
+        # central differences (test_erosion checkpoints every step, test_sediment chunks).
+        out = je.rollout(state, p, cfg, 10, checkpoint="none")
         return (
             jnp.sum(out.bodies.phi[0] * weight)
             + jnp.sum(out.scalars["acid"] ** 2)
@@ -316,7 +318,8 @@ def test_bubbles_born_in_proportion_to_gas_and_rise():
     params = je.make_params(
         cfg, gravity=[0.0, -9.81], kappa={"acid": 1.0}, acid=dict(A=0.5, B=0.0), bubble_rise_speed=2.0
     )
-    out = jax.jit(lambda s: je.rollout(s, params, cfg, 20))(state)
+    roll = jax.jit(lambda s, p: je.rollout(s, p, cfg, 20))  # compiled once, for both parameter sets
+    out = roll(state, params)
     b = out.bubbles
     produced = float(jnp.sum(out.scalars["gas"])) / 32**2
     assert int(b.born) == int(np.floor(produced / 2e-4 + 1e-9))
@@ -335,7 +338,7 @@ def test_bubbles_born_in_proportion_to_gas_and_rise():
     moved = np.asarray(after.bubbles.x[alive, 1] - b.x[alive, 1])
     np.testing.assert_allclose(moved, 2.0 * 0.01, atol=1e-9)
     # and they leave through the open top
-    later = jax.jit(lambda s: je.rollout(s, off, cfg, 60))(after)
+    later = roll(roll(roll(after, off), off), off)  # 60 steps
     assert int(np.asarray(later.bubbles.alive).sum()) == 0
 
 

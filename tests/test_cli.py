@@ -336,7 +336,7 @@ def _files(folder):
     return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, fs in os.walk(folder) for f in fs)
 
 
-def test_compile_cache_is_written_read_back_and_off_and_jaxs_own_setting_kept(tiny, tmp_path, monkeypatch):
+def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(JAXERODE_CACHE=str(cache))
@@ -353,9 +353,6 @@ def test_compile_cache_is_written_read_back_and_off_and_jaxs_own_setting_kept(ti
     assert written  # the frame loop's compiled program
     run("o2", env)
     assert _files(cache) == written  # the second run found its program under the same key
-    home = tmp_path / "home"
-    run("o3", {**env, "JAXERODE_CACHE": "off", "HOME": str(home), "XDG_CACHE_HOME": str(home / "xdg")})
-    assert not home.exists() and _files(cache) == written
     # In this process the test session configured JAX's cache: the command leaves it alone.
     import jax
 
@@ -364,6 +361,18 @@ def test_compile_cache_is_written_read_back_and_off_and_jaxs_own_setting_kept(ti
     monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
     cli._use_compile_cache()
     assert jax.config.jax_compilation_cache_dir == chosen
+    # With JAX unconfigured: 'off' leaves it so, a folder is set (only the setting is checked
+    # here; the session's cache is put back before anything compiles).
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.setenv("JAXERODE_CACHE", "off")
+        cli._use_compile_cache()
+        assert jax.config.jax_compilation_cache_dir is None
+        monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
+        cli._use_compile_cache()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "elsewhere")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", chosen)
 
 
 def test_check_and_scenes_commands(capsys):

@@ -103,7 +103,9 @@ def test_gradients_wrt_erosion_constants():
     def loss(theta):
         k, tau_c, K, speed = theta
         p = je.make_params(cfg, erosion={"k": k, "tau_c": tau_c, "K": K}, body_speed=speed[None])
-        out = je.rollout(state, p, cfg, 10, chunk=5)
+        # A checkpoint around every step as well (the large-grid memory mode), so that this mode's
+        # gradient meets central differences too (test_sediment's rollout checkpoints chunks).
+        out = je.rollout(state, p, cfg, 10, chunk=5, checkpoint="step")
         return jnp.sum(weight * B.heaviside(out.bodies.phi[0], 2 * HB))
 
     theta0 = jnp.array([0.02, 0.8, 0.4, -0.01])
@@ -116,16 +118,6 @@ def test_gradients_wrt_erosion_constants():
         fwd = jax.jvp(f, (theta0,), (e,))[1]
         assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
         assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
-
-    # Checkpointing every step as well (the large-grid memory mode) recomputes more but must give
-    # the same gradient to roundoff.
-    def loss_step(theta):
-        k, tau_c, K, speed = theta
-        p = je.make_params(cfg, erosion={"k": k, "tau_c": tau_c, "K": K}, body_speed=speed[None])
-        out = je.rollout(state, p, cfg, 10, chunk=5, checkpoint="step")
-        return jnp.sum(weight * B.heaviside(out.bodies.phi[0], 2 * HB))
-
-    np.testing.assert_allclose(jax.jit(jax.grad(loss_step))(theta0), rev, rtol=1e-10)
 
     with pytest.raises(ValueError, match="checkpoint must be 'chunk', 'step' or 'none'"):
         je.rollout(state, je.make_params(cfg), cfg, 2, checkpoint="all")

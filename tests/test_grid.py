@@ -207,7 +207,9 @@ def _remat_count(f, *args) -> int:
 def test_rollout_checkpoint_modes_recompute_what_they_say():
     """``"none"`` adds no checkpoint to those inside a step; ``"chunk"`` adds the chunks' and
     ``"step"`` one around every step as well. Counted in the rollouts' jaxprs (a scan's body is
-    the step's own jaxpr), so nothing is compiled."""
+    the step's own jaxpr). Then the "none" and "chunk" float64 gradients agree to roundoff (each
+    mode's gradient also meets central differences: "step" in test_erosion, "chunk" in
+    test_sediment, "none" in test_acid)."""
     g = je.Grid((8, 8), 1.0 / 8)
     cfg = je.Config(g, scalars=(je.ScalarField("smoke"),), buoyancy_density="smoke")
     params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0)
