@@ -385,7 +385,7 @@ def main(argv=None) -> int:
                 row.update({k: round(v, 1) for k, v in _compile_times.items()})
             row["load_avg_1min_after"] = load_avg()
             if case != "long_rollout_memory":
-                row["peak_rss_mb"] = round(peak_rss_mb(), 1)  # this process so far
+                row["peak_rss_mb"] = peak_rss_mb()  # this process so far
             emit(row, info)
             log(f"  done in {row['case_wall_s']} s")
     log(f"[fitting bench] all done in {time.perf_counter() - t_all:.0f} s")

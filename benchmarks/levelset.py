@@ -160,7 +160,7 @@ def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
         "repeats": repeats,
         "load_avg_1min_before": load,
         **out,
-        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "peak_rss_mb": peak_rss_mb(),
         "wall_s": round(time.perf_counter() - t_start, 1),
         "dtype": "float32",
         "machine": machine(),

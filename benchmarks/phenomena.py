@@ -219,7 +219,7 @@ def child(case: str, steps: int, chunk: int) -> dict:
         "finite": bool(jnp.all(state.nan_step < 0)),
         "levelset_cfl": float(state.levelset_cfl),
         "pressure_iterations": int(state.pressure_iterations),
-        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "peak_rss_mb": peak_rss_mb(),
         "dtype": "float32",
         "machine": machine(),
     }

@@ -4,9 +4,8 @@ rollout and residuals between them.
 The rollout is ``jaxerode.rollout`` from the scene's initial state with a fixed step ``dt``, one
 segment per target time, each checkpointed every ``chunk`` steps: reverse-mode memory grows with
 ``steps / chunk + chunk`` states rather than ``steps`` (unless ``checkpoint="none"`` keeps every
-step). It runs under ``jax.jvp`` (forward mode,
-what Gauss-Newton and Levenberg-Marquardt linearise with by default) and ``jax.grad`` (reverse
-mode, for maps with many entries). Everything here is the differentiated inner loop; topology
+step). It runs under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt
+linearise with by default) and ``jax.grad`` (reverse mode, for maps with many entries). Everything here is the differentiated inner loop; topology
 changes are not part of it.
 """
 

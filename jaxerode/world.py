@@ -654,7 +654,8 @@ def rollout(
     is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
     intermediates of a single step (for large grids: a 3D step at 32^3 holds 107 MB). With
     ``"none"`` no step is recomputed: reverse mode keeps every step's intermediates (memory grows
-    with ``n_steps``; ``chunk`` is ignored), the fastest choice for short rollouts on small grids.
+    with ``n_steps``; ``chunk`` is ignored). In ``benchmarks/fluid.py``'s 10-step gradient at 128^2
+    that took 3.4 instead of 4.1 to 4.3 times the forward run.
     (A step's own checkpoints, around the interpolation's hat weights and the level set's
     Runge-Kutta stages, recompute in every mode.)
     Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the
@@ -676,7 +677,8 @@ def rollout(
         s = advance(s, params)
         return s, obs_fn(s)
 
-    # No steps: nothing to checkpoint, and the scan gives the empty stack of observations.
+    # A plain scan: for "none", and for zero steps in every mode (nothing to checkpoint; the scan
+    # gives the empty stack of observations).
     if checkpoint == "none" or n_steps == 0:
         state, obs = jax.lax.scan(one, state, None, length=n_steps)
         return state if observe is None else (state, obs)

@@ -207,11 +207,17 @@ def _remat_count(f, *args) -> int:
 def test_rollout_checkpoint_modes_recompute_what_they_say():
     """``"none"`` adds no checkpoint to those inside a step; ``"chunk"`` adds the chunks' and
     ``"step"`` one around every step as well. Counted in the rollouts' jaxprs (a scan's body is
-    the step's own jaxpr). Then the "none" and "chunk" float64 gradients agree to roundoff (each
-    mode's gradient also meets central differences: "step" in test_erosion, "chunk" in
-    test_sediment, "none" in test_acid)."""
+    the step's own jaxpr). Then the three modes' float64 gradients agree to roundoff (each mode's
+    gradient also meets central differences: "step" in test_erosion, "chunk" in test_sediment,
+    "none" in test_acid). A Jacobi-preconditioned solve keeps the three compilations small: the
+    modes differ only in what the rollout recomputes, not in the step."""
     g = je.Grid((8, 8), 1.0 / 8)
-    cfg = je.Config(g, scalars=(je.ScalarField("smoke"),), buoyancy_density="smoke")
+    cfg = je.Config(
+        g,
+        scalars=(je.ScalarField("smoke"),),
+        buoyancy_density="smoke",
+        pressure=je.PressureConfig(preconditioner="jacobi"),
+    )
     params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0)
     state = je.make_state(cfg, scalars={"smoke": jnp.ones(g.shape)}, dt=0.02)
     one = _remat_count(lambda s: je.step(s, params, cfg), state)
@@ -227,10 +233,11 @@ def test_rollout_checkpoint_modes_recompute_what_they_say():
         out = je.rollout(state, p, cfg, 4, 2, checkpoint=mode)
         return jnp.sum(out.scalars["smoke"] * g.cell_centres()[..., 1])
 
-    grads = {m: jax.jit(jax.grad(loss), static_argnums=1)(params, m) for m in ("none", "chunk")}
+    grads = {m: jax.jit(jax.grad(loss), static_argnums=1)(params, m) for m in ("none", "chunk", "step")}
     assert abs(float(grads["chunk"].buoyancy_density)) > 0
-    for a, b in zip(jax.tree.leaves(grads["none"]), jax.tree.leaves(grads["chunk"])):
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+    for mode in ("none", "step"):
+        for a, b in zip(jax.tree.leaves(grads[mode]), jax.tree.leaves(grads["chunk"])):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
 
 
 def test_nan_step_names_the_first_bad_step():
