@@ -234,34 +234,35 @@ class _SplitGaussSeidel:
         coeffs = self.coeffs[colour]
         return coeffs[0] * (rs[colour] + self.neighbour_sum(colour, other, coeffs))
 
-    def half_sweeps(self, rs, x, colour: int, count: int):
-        """``count`` half-sweeps from ``colour``, ``x`` the values on the other colour; returns
-        ``(last, previous)``: the last colour updated and the other."""
+    def sweeps(self, rs, x, first: int, count: int):
+        """``count`` sweeps, each a half-sweep of colour ``first`` and one of the other, from
+        ``x``, the values on the other colour; returns the values on ``first`` and the other."""
 
-        # A fori_loop, so XLA materialises each half-sweep (fused into the next, it would be
-        # recomputed at every neighbour); a cond picks the colour, whose coefficients are then
-        # static (a dynamic index into them compiled to a copy).
+        # A fori_loop whose carry is both colours: XLA materialises each half-sweep (fused into
+        # the next, it would be recomputed at every neighbour), and no colour is copied from one
+        # carry slot to another, as a loop over single half-sweeps with a cond had to (0.11
+        # against 0.20 ms per half-sweep at 64^3, timed alone). The colours are static.
         def body(i, carry):
-            x, _ = carry
-            red = lambda x: self.update(0, rs, x)
-            black = lambda x: self.update(1, rs, x)
-            return lax.cond((colour + i) % 2 == 0, red, black, x), x
+            _, other = carry
+            mine = self.update(first, rs, other)
+            return mine, self.update(1 - first, rs, mine)
 
-        return lax.fori_loop(0, count, body, (x, x))
+        return lax.fori_loop(0, count, body, (jnp.zeros_like(x), x))
 
     def cycle(self, r, smoothing: int, coarse):
         """A V-cycle on this level: ``smoothing`` sweeps before and after ``coarse`` (the
-        correction from the next level, a function of the restricted residual)."""
+        correction from the next level, a function of the restricted residual), red-black before
+        and black-red after, so that the V-cycle is symmetric."""
         rs = (self.split(r, 0), self.split(r, 1))
-        red = self.coeffs[0][0] * rs[0]  # from a zero guess
-        black, red = self.half_sweeps(rs, red, 1, 2 * smoothing - 1)
+        # From a zero guess: the first red half-sweep reads zeros and gives rs / diag.
+        red, black = self.sweeps(rs, jnp.zeros_like(rs[1]), 0, smoothing)
         # After a black half-sweep the black residual is zero: only red cells restrict.
         residual = rs[0] + self.neighbour_sum(0, black, self.coeffs[0]) - self.coeffs[0][1] * red
         # A sum of the stacked slices: a reduction over the stack axes compiled to a slow kernel.
         total = sum(residual[p] for p in itertools.product((0, 1), repeat=self.stack))
         e = coarse(total * (0.5**self.ndim))
         # The black half-sweep that follows overwrites black cells: only red takes the correction.
-        red, black = self.half_sweeps(rs, red + e, 1, 2 * smoothing)
+        black, red = self.sweeps(rs, red + e, 1, smoothing)
         return self.merge(red, black)
 
 
