@@ -9,6 +9,12 @@ Prints one JSON object per grid on stdout.
 
     python benchmarks/pressure_profile.py --cases 128,256,64x3
     python benchmarks/pressure_profile.py --cases 64x3 --variants "smoother='jacobi';smoother='rbgs'"
+    python benchmarks/pressure_profile.py --cases 64x3,256 --against /path/to/other/checkout
+
+``--against`` times this checkout's projection and another checkout's on the same captured
+problem, interleaved in one process (``--rounds`` rounds; each timing is a ``fori_loop`` of
+``--inner`` projections, so a still obstacle's set-up is hoisted as in a rollout), and reports
+whether the two agree.
 
 (Run it from the repository root with the checkout on ``PYTHONPATH`` when jaxerode is installed
 from another checkout.)
@@ -17,7 +23,6 @@ from another checkout.)
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -112,6 +117,8 @@ def profile(n, ndim, args):
     out["per_iteration_ms"] = out["project_ms"] / max(out["pcg_iterations"], 1)
     if args.variants:
         out["variants"] = compare_variants(pargs, args)
+    if args.against:
+        out["against"] = compare_checkout(pargs, args)
     out = {k: (round(v, 4) if k.endswith("_ms") else v) for k, v in out.items()}
     out["load_avg_1min"] = os.getloadavg()[0]
     return out
@@ -158,6 +165,67 @@ def compare_variants(pargs, args):
     return out
 
 
+def _load_other(path):
+    """The ``jaxerode`` package of another checkout, imported as ``jaxerode_against``."""
+    import importlib
+    import pathlib
+    import re
+    import shutil
+    import tempfile
+
+    src = pathlib.Path(path, "jaxerode")
+    if not (src / "__init__.py").exists():
+        raise SystemExit(f"--against: no jaxerode package in {path}")
+    for f in src.rglob("*.py"):
+        if re.search(r"^\s*(from|import) jaxerode\b", f.read_text(), re.MULTILINE):
+            raise SystemExit(f"--against: {f} imports jaxerode by name; only relative imports can be aliased")
+    root = tempfile.mkdtemp(prefix="jaxerode-against-")
+    shutil.copytree(src, pathlib.Path(root, "jaxerode_against"))
+    sys.path.insert(0, root)
+    return importlib.import_module("jaxerode_against.fluid.pressure")
+
+
+def compare_checkout(pargs, args):
+    """Projection time of this checkout and of ``--against``, interleaved (medians, minima)."""
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    from jaxerode.fluid import pressure
+
+    other = _load_other(args.against)
+    u, g, bcs, fractions, u_solid, q0, pcfg = pargs
+    inner = args.inner
+
+    def repeated(module):
+        def run(u, q0, fractions):
+            def body(i, carry):
+                uu, q = carry
+                u2, q2, _ = module.project(uu, g, bcs, fractions, u_solid, q, pcfg)
+                return tuple(a * 0.999 for a in u2), q2  # a new problem each time
+
+            return lax.fori_loop(0, inner, body, (u, q0))
+
+        return jax.jit(run)
+
+    fns = {"this": repeated(pressure), "against": repeated(other)}
+    results = {k: jax.block_until_ready(f(u, q0, fractions)) for k, f in fns.items()}
+    diff = max(
+        float(jnp.max(jnp.abs(a - b))) for a, b in zip(*(jax.tree.leaves(r) for r in results.values()))
+    )
+    times = {k: [] for k in fns}
+    for _ in range(args.rounds):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(u, q0, fractions))
+            times[k].append((time.perf_counter() - t0) * 1e3 / inner)
+    out = {"path": os.path.abspath(args.against), "max_abs_difference": diff, "projections_per_timing": inner}
+    for k, v in times.items():
+        out[f"{k}_project_ms"] = round(statistics.median(v), 3)
+        out[f"{k}_project_ms_min"] = round(min(v), 3)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cases", default="128,64x3", help="comma-separated N or Nx3 (default 128,64x3)")
@@ -167,11 +235,17 @@ def main(argv=None):
     p.add_argument(
         "--variants", help="';'-separated V-cycle keyword sets to compare, e.g. \"smoother='jacobi';\""
     )
-    p.add_argument("--rounds", type=int, default=9, help="interleaved rounds of --variants (default 9)")
+    p.add_argument(
+        "--rounds", type=int, default=9, help="interleaved rounds of --variants or --against (default 9)"
+    )
+    p.add_argument("--against", help="another checkout whose projection is timed interleaved with this one's")
     args = p.parse_args(argv)
+    from common import emit, machine
+
+    info = machine()
     for case in args.cases.split(","):
         n, _, d = case.partition("x")
-        print(json.dumps(profile(int(n), int(d or 2), args)), flush=True)
+        emit(profile(int(n), int(d or 2), args), info)
 
 
 if __name__ == "__main__":
