@@ -12,9 +12,11 @@ Prints one JSON object per grid on stdout.
     python benchmarks/pressure_profile.py --cases 64x3,256 --against /path/to/other/checkout
 
 ``--against`` times this checkout's projection and another checkout's on the same captured
-problem, interleaved in one process (``--rounds`` rounds; each timing is a ``fori_loop`` of
-``--inner`` projections, so a still obstacle's set-up is hoisted as in a rollout), and reports
-whether the two agree.
+problem, interleaved in one process (``--rounds`` rounds, the order alternating; each timing is a
+``fori_loop`` of ``--inner`` projections, the captured problem and then each result scaled by
+0.999 and projected again, so a still obstacle's set-up is hoisted as in a rollout), and reports
+whether the two agree and the other checkout's commit. Only ``project`` and what it imports come
+from the other checkout (its package is copied and imported as ``jaxerode_against``).
 
 (Run it from the repository root with the checkout on ``PYTHONPATH`` when jaxerode is installed
 from another checkout.)
@@ -23,6 +25,7 @@ from another checkout.)
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -165,12 +168,16 @@ def compare_variants(pargs, args):
     return out
 
 
+@functools.cache
 def _load_other(path):
-    """The ``jaxerode`` package of another checkout, imported as ``jaxerode_against``."""
+    """The ``jaxerode`` package of another checkout, imported as ``jaxerode_against``, and that
+    checkout's commit (``+dirty`` with uncommitted changes)."""
+    import atexit
     import importlib
     import pathlib
     import re
     import shutil
+    import subprocess
     import tempfile
 
     src = pathlib.Path(path, "jaxerode")
@@ -180,20 +187,41 @@ def _load_other(path):
         if re.search(r"^\s*(from|import) jaxerode\b", f.read_text(), re.MULTILINE):
             raise SystemExit(f"--against: {f} imports jaxerode by name; only relative imports can be aliased")
     root = tempfile.mkdtemp(prefix="jaxerode-against-")
+    atexit.register(shutil.rmtree, root, True)
     shutil.copytree(src, pathlib.Path(root, "jaxerode_against"))
     sys.path.insert(0, root)
-    return importlib.import_module("jaxerode_against.fluid.pressure")
+    module = importlib.import_module("jaxerode_against.fluid.pressure")
+    try:
+        git = ["git", "-C", str(path)]
+        commit = subprocess.run(
+            [*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        )
+        dirty = subprocess.run(
+            [*git, "status", "--porcelain", "--untracked-files=no"],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        version = commit.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        version = None
+    return module, version
 
 
 def compare_checkout(pargs, args):
-    """Projection time of this checkout and of ``--against``, interleaved (medians, minima)."""
+    """Projection time of this checkout and of ``--against``, interleaved (medians, minima).
+
+    Each timing is a ``fori_loop`` of ``--inner`` projections: the captured problem, then each
+    result scaled by 0.999 and projected again. Only ``project`` and what it imports come from
+    the other checkout; the grid, boundaries and pressure settings are this checkout's objects.
+    """
     import jax
-    import jax.numpy as jnp
+    import numpy as np
     from jax import lax
 
     from jaxerode.fluid import pressure
 
-    other = _load_other(args.against)
+    other, other_version = _load_other(os.path.abspath(args.against))
     u, g, bcs, fractions, u_solid, q0, pcfg = pargs
     inner = args.inner
 
@@ -209,17 +237,25 @@ def compare_checkout(pargs, args):
         return jax.jit(run)
 
     fns = {"this": repeated(pressure), "against": repeated(other)}
-    results = {k: jax.block_until_ready(f(u, q0, fractions)) for k, f in fns.items()}
-    diff = max(
-        float(jnp.max(jnp.abs(a - b))) for a, b in zip(*(jax.tree.leaves(r) for r in results.values()))
-    )
+    results = {k: jax.tree.leaves(jax.block_until_ready(f(u, q0, fractions))) for k, f in fns.items()}
+    pairs = [(np.asarray(a), np.asarray(b)) for a, b in zip(results["this"], results["against"])]
     times = {k: [] for k in fns}
-    for _ in range(args.rounds):
-        for k, f in fns.items():
+    for i in range(args.rounds):
+        order = list(fns) if i % 2 == 0 else list(fns)[::-1]
+        for k in order:
             t0 = time.perf_counter()
-            jax.block_until_ready(f(u, q0, fractions))
+            jax.block_until_ready(fns[k](u, q0, fractions))
             times[k].append((time.perf_counter() - t0) * 1e3 / inner)
-    out = {"path": os.path.abspath(args.against), "max_abs_difference": diff, "projections_per_timing": inner}
+    out = {
+        "path": os.path.abspath(args.against),
+        "against_code": other_version,
+        # Equal values (NaN where NaN); the sign of a zero is not compared.
+        "equal": all(np.array_equal(a, b, equal_nan=True) for a, b in pairs),
+        "max_abs_difference": max(float(np.nanmax(np.abs(a - b))) for a, b in pairs),
+        "finite": all(bool(np.isfinite(a).all() and np.isfinite(b).all()) for a, b in pairs),
+        "projections_per_timing": inner,
+        "rounds": args.rounds,
+    }
     for k, v in times.items():
         out[f"{k}_project_ms"] = round(statistics.median(v), 3)
         out[f"{k}_project_ms_min"] = round(min(v), 3)

@@ -146,18 +146,22 @@ def test_split_gauss_seidel_vcycle_is_the_masked_one_and_symmetric(case):
     _, _, fluid = multigrid.stencil_operator(g, weights)
     assert 0 < float(jnp.sum(fluid)) < fluid.size  # an obstacle is in the box
 
-    @functools.partial(jax.jit, static_argnums=0)
-    def assemble(smoother, weights, fluid):
-        vcycle = multigrid.vcycle_preconditioner(g, bcs, weights, fluid, 2, smoother=smoother, min_cells=2)
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def assemble(smoother, smoothing, weights, fluid):
+        vcycle = multigrid.vcycle_preconditioner(
+            g, bcs, weights, fluid, smoothing, smoother=smoother, min_cells=2
+        )
         eye = jnp.eye(fluid.size, dtype=jnp.float64).reshape((fluid.size, *g.shape))
         return jax.vmap(vcycle)(eye).reshape(fluid.size, -1)
 
-    m_split = np.asarray(assemble("rbgs", weights, fluid))
-    m_masked = np.asarray(assemble("rbgs_masked", weights, fluid))
-    scale = np.abs(m_masked).max()
-    np.testing.assert_allclose(m_split, m_masked, rtol=0, atol=1e-12 * scale)
-    np.testing.assert_allclose(m_split, m_split.T, rtol=0, atol=1e-12 * scale)
-    assert np.linalg.eigvalsh(0.5 * (m_split + m_split.T)).min() > 0
+    # Every smoothing count: the split smoother's loop runs pairs of half-sweeps, one pair per sweep.
+    for smoothing in (1, 2, 3):
+        m_split = np.asarray(assemble("rbgs", smoothing, weights, fluid))
+        m_masked = np.asarray(assemble("rbgs_masked", smoothing, weights, fluid))
+        scale = np.abs(m_masked).max()
+        np.testing.assert_allclose(m_split, m_masked, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(m_split, m_split.T, rtol=0, atol=1e-12 * scale)
+        assert np.linalg.eigvalsh(0.5 * (m_split + m_split.T)).min() > 0
 
 
 def test_projection_keeps_solid_velocity_inside_obstacles():
@@ -238,3 +242,9 @@ def test_inflow_faces_stay_open_next_to_a_solid_elsewhere():
     fr = fluid_fractions(g, cfg.boundaries, phi, jnp.float64)
     np.testing.assert_array_equal(np.asarray(fr[0][0]), 1.0)
     np.testing.assert_array_equal(np.asarray(fr[0][-1]), 1.0)
+
+
+@pytest.mark.parametrize("smoothing", [0, 1.5])
+def test_pressure_config_rejects_a_smoothing_count_below_one(smoothing):
+    with pytest.raises(ValueError, match=r"PressureConfig\.smoothing must be an integer >= 1, got"):
+        je.PressureConfig(smoothing=smoothing)

@@ -15,8 +15,8 @@ requires. On every level but the coarsest it runs on the parity sub-lattices
 Compiled-code shape matters as much as the arithmetic on CPU: XLA fuses an elementwise producer
 into each consumer, so chained stencils without a materialised array between them recompute every
 point 2d + 1 times per stencil, compounding. The sweeps therefore run as ``lax.fori_loop`` carries
-(XLA inlines loops of one trip, so the structure keeps chains short), and each operator reads its
-neighbours from one padded copy of its argument.
+(XLA inlines loops of one trip, so none has one), and each operator reads its neighbours from one
+padded copy of its argument.
 """
 
 from __future__ import annotations
@@ -247,7 +247,18 @@ class _SplitGaussSeidel:
             mine = self.update(first, rs, other)
             return mine, self.update(1 - first, rs, mine)
 
-        return lax.fori_loop(0, count, body, (jnp.zeros_like(x), x))
+        if count > 1:
+            return lax.fori_loop(0, count, body, (jnp.zeros_like(x), x))
+
+        # XLA inlines a loop of one trip and fused its two half-sweeps (twice as slow at 64^3):
+        # one half-sweep per trip instead, the colour picked by a cond.
+        def half(i, carry):
+            x, _ = carry
+            colour = lambda c: lambda x: self.update(c, rs, x)
+            return lax.cond(i == 0, colour(first), colour(1 - first), x), x
+
+        other, mine = lax.fori_loop(0, 2, half, (x, x))
+        return mine, other
 
     def cycle(self, r, smoothing: int, coarse):
         """A V-cycle on this level: ``smoothing`` sweeps before and after ``coarse`` (the

@@ -58,6 +58,8 @@ class PressureConfig:
             raise ValueError(f"PressureConfig.rtol must be in (0, 1), got {self.rtol!r}")
         if self.max_iterations < 1:
             raise ValueError(f"PressureConfig.max_iterations must be >= 1, got {self.max_iterations!r}")
+        if not (isinstance(self.smoothing, int) and self.smoothing >= 1):
+            raise ValueError(f"PressureConfig.smoothing must be an integer >= 1, got {self.smoothing!r}")
         if self.preconditioner not in ("multigrid", "jacobi", "none"):
             raise ValueError(
                 "PressureConfig.preconditioner must be 'multigrid', 'jacobi' or 'none', "
