@@ -31,10 +31,11 @@ def load_avg() -> float | None:
 
 
 @functools.cache
-def code_version() -> str | None:
-    """The checkout's commit (short hash, ``+dirty`` with uncommitted changes), or None outside
-    git. Changes under ``benchmarks/results/`` (a results file being written) do not count."""
-    here = os.path.dirname(os.path.abspath(__file__))
+def code_version(checkout: str | None = None) -> str | None:
+    """The commit of ``checkout`` (default: this one) as a short hash, ``+dirty`` with uncommitted
+    changes, or None outside git. Changes under ``benchmarks/results/`` (a results file being
+    written) do not count."""
+    here = checkout or os.path.dirname(os.path.abspath(__file__))
     try:
         run = lambda *cmd: subprocess.run(
             ["git", "-C", here, *cmd], check=False, capture_output=True, text=True

@@ -129,7 +129,7 @@ def profile(n, ndim, args):
 
 def compare_variants(pargs, args):
     """PCG iterations and projection time per V-cycle variant, timed interleaved (``--rounds``
-    rounds, medians). A variant is keyword arguments of ``vcycle_preconditioner``, e.g.
+    rounds, medians, ``interleaved``). A variant is keyword arguments of ``vcycle_preconditioner``, e.g.
     ``smoother='rbgs',smoothing=2``; ``""`` is the default."""
     import ast
 
@@ -157,15 +157,23 @@ def compare_variants(pargs, args):
 
         fns[spec or "default"] = jax.jit(project)
     out = {k: {"pcg_iterations": int(f(u, q0)[2]["num_steps"])} for k, f in fns.items()}
-    times = {k: [] for k in fns}
-    for _ in range(args.rounds):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(u, q0))
-            times[k].append((time.perf_counter() - t0) * 1e3)
-    for k, v in times.items():
+    for k, v in interleaved(fns, (u, q0), args.rounds).items():
         out[k]["project_ms"] = round(statistics.median(v), 3)
     return out
+
+
+def interleaved(fns, inputs, rounds, per_call=1):
+    """Milliseconds per call (divided by ``per_call``) of each compiled function on ``inputs``,
+    ``rounds`` times, the functions taking turns and their order reversed every other round."""
+    import jax
+
+    times = {k: [] for k in fns}
+    for i in range(rounds):
+        for k in list(fns) if i % 2 == 0 else list(fns)[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(fns[k](*inputs))
+            times[k].append((time.perf_counter() - t0) * 1e3 / per_call)
+    return times
 
 
 @functools.cache
@@ -177,8 +185,9 @@ def _load_other(path):
     import pathlib
     import re
     import shutil
-    import subprocess
     import tempfile
+
+    from common import code_version
 
     src = pathlib.Path(path, "jaxerode")
     if not (src / "__init__.py").exists():
@@ -191,20 +200,7 @@ def _load_other(path):
     shutil.copytree(src, pathlib.Path(root, "jaxerode_against"))
     sys.path.insert(0, root)
     module = importlib.import_module("jaxerode_against.fluid.pressure")
-    try:
-        git = ["git", "-C", str(path)]
-        commit = subprocess.run(
-            [*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
-        )
-        dirty = subprocess.run(
-            [*git, "status", "--porcelain", "--untracked-files=no"],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-        version = commit.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        version = None
+    version = code_version(path)
     return module, version
 
 
@@ -225,7 +221,7 @@ def compare_checkout(pargs, args):
     u, g, bcs, fractions, u_solid, q0, pcfg = pargs
     inner = args.inner
 
-    def repeated(module):
+    def looped(module):
         def run(u, q0, fractions):
             def body(i, carry):
                 uu, q = carry
@@ -236,16 +232,10 @@ def compare_checkout(pargs, args):
 
         return jax.jit(run)
 
-    fns = {"this": repeated(pressure), "against": repeated(other)}
+    fns = {"this": looped(pressure), "against": looped(other)}
     results = {k: jax.tree.leaves(jax.block_until_ready(f(u, q0, fractions))) for k, f in fns.items()}
     pairs = [(np.asarray(a), np.asarray(b)) for a, b in zip(results["this"], results["against"])]
-    times = {k: [] for k in fns}
-    for i in range(args.rounds):
-        order = list(fns) if i % 2 == 0 else list(fns)[::-1]
-        for k in order:
-            t0 = time.perf_counter()
-            jax.block_until_ready(fns[k](u, q0, fractions))
-            times[k].append((time.perf_counter() - t0) * 1e3 / inner)
+    times = interleaved(fns, (u, q0, fractions), args.rounds, per_call=inner)
     out = {
         "path": os.path.abspath(args.against),
         "against_code": other_version,

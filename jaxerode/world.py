@@ -405,19 +405,12 @@ def obstacle_fields(config: Config, t, dtype, bodies: solid.Bodies | None = None
     # loop; the barriers keep it from also constant-folding them from the coordinates (at 128^3 that
     # doubled the compile time, 11 to 22 s, and added 0.8 GB).
     phi = jnp.min(distances(jax.lax.optimization_barrier(g.cell_centres(dtype))), axis=0)
-    if bodies is None and not any(ob.moving for ob in config.obstacles):
-        # Every solid is still: the nearest one's velocity is zero wherever it is, so there is
-        # nothing to search for.
-        return phi, tuple(jnp.zeros(g.face_shape(a), dtype) for a in range(g.ndim))
     u_solid = []
     for a in range(g.ndim):
         xf = jax.lax.optimization_barrier(g.face_centres(a, dtype))
         vels = [ob.velocity_at(xf, t)[..., a][None] for ob in config.obstacles]
         if bodies is not None:
             vels.append(solid.rigid_velocity(bodies, xf)[..., a])
-        if bodies is None and len(config.obstacles) == 1:
-            u_solid.append(vels[0][0])  # the one solid is the nearest everywhere
-            continue
         nearest = jnp.argmin(distances(xf), axis=0)
         u_solid.append(jnp.take_along_axis(jnp.concatenate(vels), nearest[None], axis=0)[0])
     return phi, tuple(u_solid)

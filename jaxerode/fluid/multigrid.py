@@ -248,14 +248,15 @@ class _SplitGaussSeidel:
             return mine, self.update(1 - first, rs, mine)
 
         if count > 1:
-            return lax.fori_loop(0, count, body, (jnp.zeros_like(x), x))
+            return lax.fori_loop(0, count, body, (x, x))  # the first slot is only overwritten
 
         # XLA inlines a loop of one trip and fused its two half-sweeps (twice as slow at 64^3):
         # one half-sweep per trip instead, the colour picked by a cond.
         def half(i, carry):
             x, _ = carry
-            colour = lambda c: lambda x: self.update(c, rs, x)
-            return lax.cond(i == 0, colour(first), colour(1 - first), x), x
+            mine = lambda x: self.update(first, rs, x)
+            other = lambda x: self.update(1 - first, rs, x)
+            return lax.cond(i == 0, mine, other, x), x
 
         other, mine = lax.fori_loop(0, 2, half, (x, x))
         return mine, other
