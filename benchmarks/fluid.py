@@ -23,11 +23,12 @@ Cases (``--list`` prints them):
 * ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
   respect to all Params and the initial smoke field) over the time of the same 10 steps forward
   (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs. The rollout
-  is checkpointed as ``jaxerode.rollout`` does by default (chunks of 3 + 3 + 3 + 1 steps,
-  recomputed on the way back); ``grad_over_forward_no_checkpoint`` is the same gradient with
-  ``checkpoint="none"`` (no step recomputed), timed alongside in alternating order (its compilation
-  in ``first_call_no_checkpoint_s``), and ``no_checkpoint_max_rel_diff`` how far the two gradients
-  differ (largest difference over largest entry, per leaf). The case's ``peak_rss_mb`` covers both.
+  is checkpointed as ``jaxerode.rollout`` does by default (``checkpoint="auto"``, which resolves
+  to ``checkpoint``: ``"none"`` here, no step recomputed); ``grad_over_forward_chunk`` is the same
+  gradient with ``checkpoint="chunk"`` (chunks of 3 + 3 + 3 + 1 steps, recomputed on the way back),
+  timed alongside in alternating order (its compilation in ``first_call_chunk_s``), and
+  ``chunk_max_rel_diff`` how far the two gradients differ (largest difference over largest entry,
+  per leaf). The case's ``peak_rss_mb`` covers both.
 * ``grad_128_mc``: the same with MacCormack advection.
 
 The peer is PhiFlow 3 (``pip install phiflow==3.4.0``, the ``bench`` extra) on its JAX backend:
@@ -221,17 +222,18 @@ def run_jaxerode_grad(spec, args) -> dict:
     cfg, params, state = jaxerode_setup(spec)
     n = GRAD_STEPS
 
-    def forward(p, s, checkpoint="chunk"):
+    def forward(p, s, checkpoint="auto"):
         return je.rollout(s, p, cfg, n, checkpoint=checkpoint)
 
-    def loss(p, smoke0, s, checkpoint="chunk"):
+    def loss(p, smoke0, s, checkpoint="auto"):
         s = eqx.tree_at(lambda st: st.scalars, s, {**s.scalars, "smoke": smoke0})
         return jnp.sum(forward(p, s, checkpoint).scalars["smoke"])
 
+    mode = je.world.checkpoint_plan(cfg, state, n)[0]
     fwd = jax.jit(forward)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
-    # The same gradient with nothing recomputed (rollout's checkpoint="none"), timed alongside.
-    grad_kept = jax.jit(jax.grad(functools.partial(loss, checkpoint="none"), argnums=(0, 1)))
+    # The same gradient with each chunk of steps recomputed (checkpoint="chunk"), timed alongside.
+    grad_chunk = jax.jit(jax.grad(functools.partial(loss, checkpoint="chunk"), argnums=(0, 1)))
     t0 = time.perf_counter()
     s = jax.block_until_ready(fwd(params, state))
     fwd_compile = time.perf_counter() - t0
@@ -243,41 +245,42 @@ def run_jaxerode_grad(spec, args) -> dict:
     g = jax.block_until_ready(grad(params, smoke0, s0))
     grad_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
-    kept_compile = time.perf_counter() - t0
-    f_times, g_times, k_times = [], [], []
+    g_chunk = jax.block_until_ready(grad_chunk(params, smoke0, s0))
+    chunk_compile = time.perf_counter() - t0
+    f_times, g_times, c_times = [], [], []
     for i in range(args.repeats):
         t0 = time.perf_counter()
         s1 = jax.block_until_ready(fwd(params, s0))
         f_times.append((time.perf_counter() - t0) * 1e3)
         # The two gradients in alternating order, so that neither always follows the other.
-        for which in ("default", "kept") if i % 2 == 0 else ("kept", "default"):
+        for which in ("default", "chunk") if i % 2 == 0 else ("chunk", "default"):
             t0 = time.perf_counter()
             if which == "default":
                 g = jax.block_until_ready(grad(params, smoke0, s0))
                 g_times.append((time.perf_counter() - t0) * 1e3)
             else:
-                g_kept = jax.block_until_ready(grad_kept(params, smoke0, s0))
-                k_times.append((time.perf_counter() - t0) * 1e3)
-    f_ms, g_ms, k_ms = statistics.median(f_times), statistics.median(g_times), statistics.median(k_times)
-    kept_diff = max(
+                g_chunk = jax.block_until_ready(grad_chunk(params, smoke0, s0))
+                c_times.append((time.perf_counter() - t0) * 1e3)
+    f_ms, g_ms, c_ms = statistics.median(f_times), statistics.median(g_times), statistics.median(c_times)
+    chunk_diff = max(
         float(jnp.max(jnp.abs(a - b)) / jnp.maximum(jnp.max(jnp.abs(b)), 1e-30))
-        for a, b in zip(jax.tree.leaves(g_kept), jax.tree.leaves(g))
+        for a, b in zip(jax.tree.leaves(g_chunk), jax.tree.leaves(g))
     )
-    g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves((g, g_kept)))
+    g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves((g, g_chunk)))
     out = {
         "forward_ms": round(f_ms, 2),
         "grad_ms": round(g_ms, 2),
         "grad_over_forward": round(g_ms / f_ms, 3),
-        "grad_ms_no_checkpoint": round(k_ms, 2),
-        "grad_over_forward_no_checkpoint": round(k_ms / f_ms, 3),
-        "no_checkpoint_max_rel_diff": kept_diff,
+        "checkpoint": mode,
+        "grad_ms_chunk": round(c_ms, 2),
+        "grad_over_forward_chunk": round(c_ms / f_ms, 3),
+        "chunk_max_rel_diff": chunk_diff,
         "ms_per_step": round(f_ms / n, 3),
         "grad_steps": n,
         "repeats": args.repeats,
         "warmup_steps": max(1, -(-args.warmup // n)) * n,
         "first_call_s": round(fwd_compile + grad_compile, 2),
-        "first_call_no_checkpoint_s": round(kept_compile, 2),
+        "first_call_chunk_s": round(chunk_compile, 2),
         "dtype": str(s1.pressure.dtype),
         "grad_finite": g_finite,
         "d_loss_d_buoyancy": float(g[0].buoyancy_density),

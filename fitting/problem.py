@@ -23,6 +23,7 @@ import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import scene as sc
 from jaxerode import simulate
+from jaxerode import world
 from jaxerode.world import CHECKPOINTS, choices
 
 from . import losses
@@ -30,12 +31,6 @@ from .free import Parameters, parameters
 from .targets import Target
 
 RESIDUALS = ("sdf", "occupancy", "surface", "silhouette")
-# Reverse-mode intermediates of one step per fluid or body cell, in float64 (a bound on what
-# benchmarks/gradient_profile.py measured: 1.2 KB on the 2D flume, 2.5 KB on the 3D one at 32^3),
-# and the size of a chunk's intermediates above which the "auto" checkpoint also checkpoints
-# every step.
-BYTES_PER_CELL_STEP = 3072
-AUTO_STEP_BYTES = 512 * 2**20
 
 
 def fixed_dt(scene: sc.Scene) -> float:
@@ -111,9 +106,9 @@ class Problem(_Objective):
         width: smoothing width of occupancies and silhouettes, in body cells.
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``; unused with ``"none"``).
         checkpoint: ``"chunk"``, ``"step"``, ``"none"`` (no step recomputed, reverse-mode memory
-            growing with the steps; see ``jaxerode.rollout``) or ``"auto"``: ``"step"``
-            where a chunk's intermediates would pass ``AUTO_STEP_BYTES`` (at an estimated 3 KiB per
-            fluid and body cell and step in float64).
+            growing with the steps; see ``jaxerode.rollout``) or ``"auto"``: ``"none"`` where
+            all the steps' intermediates fit in ``jaxerode.world.AUTO_BYTES``, else ``"chunk"``
+            where a chunk's do, else ``"step"`` (by ``jaxerode.world.step_bytes``' estimate).
         dt: the step (s); default ``fixed_dt(scene)``.
         regularisers: penalties on free maps.
         samples: points per pixel ray of a 3D silhouette.
@@ -220,9 +215,9 @@ class Problem(_Objective):
     def _mode(self, chunk: int) -> str:
         if self.checkpoint != "auto":
             return self.checkpoint
-        itemsize = jnp.dtype(self._state0.pressure.dtype).itemsize
-        cells = int(np.prod(self.scene.config.grid.shape)) + int(np.prod(self._state0.bodies.phi.shape))
-        return "step" if chunk * cells * BYTES_PER_CELL_STEP * itemsize / 8 > AUTO_STEP_BYTES else "chunk"
+        # All segments go into one gradient: "none" only where every step's intermediates fit.
+        per_step = world.step_bytes(self.scene.config, self._state0)
+        return world.auto_checkpoint(per_step, max(self.steps), chunk)
 
     def _target_residual(self, i, bodies: solid.Bodies):
         t = self.targets[i]

@@ -629,12 +629,51 @@ def make_step(config: Config):
 
 
 CHECKPOINTS = ("chunk", "step", "none")
+# Reverse-mode intermediates of one step per fluid or body cell, in float64: a bound on what
+# benchmarks/gradient_profile.py measured (1.2 KB on the 2D flume, 2.5 KB on the 3D one at 32^3;
+# tests/test_grid.py checks it on two steps). Half of it in float32.
+BYTES_PER_CELL_STEP = 3072
+# What ``checkpoint="auto"`` lets reverse mode keep of the steps' intermediates (bytes).
+AUTO_BYTES = 512 * 2**20
 
 
 def choices(names) -> str:
     """``'a', 'b' or 'c'``: the allowed names, for an error message."""
     quoted = [repr(n) for n in names]
     return ", ".join(quoted[:-1]) + f" or {quoted[-1]}"
+
+
+def step_bytes(config: Config, state: State) -> int:
+    """An upper estimate (bytes) of the intermediates reverse mode keeps for one step of ``state``
+    (``BYTES_PER_CELL_STEP`` per fluid and body cell, scaled to the state's float size)."""
+    cells = math.prod(config.grid.shape)
+    if state.bodies is not None:
+        cells += math.prod(state.bodies.phi.shape)
+    return cells * BYTES_PER_CELL_STEP * jnp.dtype(state.pressure.dtype).itemsize // 8
+
+
+def auto_checkpoint(per_step: int, n_steps: int, chunk: int, budget: int = AUTO_BYTES) -> str:
+    """The checkpoint mode ``rollout(checkpoint="auto")`` takes: ``"none"`` where ``n_steps`` steps'
+    intermediates (``per_step`` bytes each) fit in ``budget`` bytes, else ``"chunk"`` where a chunk's
+    do, else ``"step"``."""
+    if n_steps * per_step <= budget:
+        return "none"
+    return "chunk" if chunk * per_step <= budget else "step"
+
+
+def checkpoint_plan(
+    config: Config, state: State, n_steps: int, chunk: int | None = None, checkpoint: str = "auto"
+) -> tuple[str, int]:
+    """The checkpoint mode (``"auto"`` resolved) and the chunk (steps; default ``sqrt(n_steps)``)
+    that ``rollout`` uses for these arguments."""
+    if n_steps < 0:
+        raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
+    if checkpoint not in ("auto", *CHECKPOINTS):
+        raise ValueError(f"rollout: checkpoint must be {choices(('auto', *CHECKPOINTS))}, got {checkpoint!r}")
+    chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
+    if checkpoint == "auto":
+        checkpoint = auto_checkpoint(step_bytes(config, state), n_steps, chunk)
+    return checkpoint, chunk
 
 
 def rollout(
@@ -644,7 +683,7 @@ def rollout(
     n_steps: int,
     chunk: int | None = None,
     observe=None,
-    checkpoint: str = "chunk",
+    checkpoint: str = "auto",
 ):
     """Take ``n_steps`` steps with ``lax.scan``, checkpointed every ``chunk`` steps.
 
@@ -654,20 +693,19 @@ def rollout(
     is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
     intermediates of a single step (for large grids: a 3D step at 32^3 holds 107 MB). With
     ``"none"`` no step is recomputed: reverse mode keeps every step's intermediates (memory grows
-    with ``n_steps``; ``chunk`` is ignored). In ``benchmarks/fluid.py``'s 10-step gradient at 128^2
-    that took 3.4 instead of 4.1 to 4.3 times the forward run.
+    with ``n_steps``; ``chunk`` is ignored). ``"auto"`` (the default) takes the first of ``"none"``,
+    ``"chunk"`` and ``"step"`` whose intermediates fit in ``AUTO_BYTES`` by the estimate of
+    ``step_bytes`` (``auto_checkpoint``): in ``benchmarks/fluid.py``'s 10-step gradient at 128^2
+    that is ``"none"``, which took 0.80 to 0.83 of the time of ``"chunk"`` (``benchmarks/README.md``).
     (A step's own checkpoints, around the interpolation's hat weights and the level set's
-    Runge-Kutta stages, recompute in every mode.)
+    Runge-Kutta stages, recompute in every mode.) The mode changes only what reverse mode keeps
+    and recomputes: values and derivatives agree to roundoff.
     Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the
     stacked observations after every step.
 
     Returns ``state`` or ``(state, observations)``.
     """
-    if n_steps < 0:
-        raise ValueError(f"rollout: n_steps must be >= 0, got {n_steps}")
-    if checkpoint not in CHECKPOINTS:
-        raise ValueError(f"rollout: checkpoint must be {choices(CHECKPOINTS)}, got {checkpoint!r}")
-    chunk = max(1, min(chunk or max(1, int(math.sqrt(max(n_steps, 1)))), max(n_steps, 1)))
+    checkpoint, chunk = checkpoint_plan(config, state, n_steps, chunk, checkpoint)
     obs_fn = observe if observe is not None else (lambda s: None)
     advance = functools.partial(step, config=config)
     if checkpoint == "step":

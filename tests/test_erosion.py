@@ -119,7 +119,7 @@ def test_gradients_wrt_erosion_constants():
         assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
         assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
 
-    with pytest.raises(ValueError, match="checkpoint must be 'chunk', 'step' or 'none'"):
+    with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk', 'step' or 'none'"):
         je.rollout(state, je.make_params(cfg), cfg, 2, checkpoint="all")
 
 

@@ -279,8 +279,8 @@ def test_stops_and_errors():
         Problem(scene, {"erosion.k": -1.0}, [target])
     with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk', 'step' or 'none', got 'all'"):
         Problem(scene, ["erosion.k"], [target], checkpoint="all")
-    # the small flume keeps a chunk's intermediates; a 3D flume at 64^3 checkpoints every step
-    assert Problem(scene, ["erosion.k"], [target])._mode(5) == "chunk"
+    # the small flume keeps every step's intermediates; a 3D flume at 64^3 checkpoints every step
+    assert Problem(scene, ["erosion.k"], [target])._mode(5) == "none"
     kept = Problem(scene, ["erosion.k"], [target], checkpoint="none", chunk=7)
     assert [(mode, chunk) for _, chunk, mode in kept._plan] == [("none", 0)]
     big = scenes.parse(scenes.flume3d(1000))

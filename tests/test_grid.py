@@ -1,6 +1,7 @@
 """Grids, stencils, sampling, boundary ghosts, the rollout, and the public API's documentation."""
 
 import inspect
+import math
 
 import jax
 import jax.extend
@@ -223,10 +224,11 @@ def test_rollout_checkpoint_modes_recompute_what_they_say():
     one = _remat_count(lambda s: je.step(s, params, cfg), state)
     counts = {
         mode: _remat_count(lambda s, mode=mode: je.rollout(s, params, cfg, 4, 2, checkpoint=mode), state)
-        for mode in ("none", "chunk", "step")
+        for mode in ("none", "chunk", "step", "auto")
     }
     assert one > 0  # the interpolation's own checkpoint
-    assert counts == {"none": one, "chunk": one + 1, "step": one + 2}, (counts, one)
+    # four steps of an 8x8 grid fit the budget: "auto" keeps them all
+    assert counts == {"none": one, "chunk": one + 1, "step": one + 2, "auto": one}, (counts, one)
 
     # Whatever is recomputed, the gradient is the same (float64, to roundoff).
     def loss(p, mode):
@@ -320,3 +322,38 @@ def _public_callables():
 def test_every_public_function_and_class_has_a_docstring():
     missing = [name for name, obj in _public_callables().items() if not (obj.__doc__ or "").strip()]
     assert not missing, missing
+
+
+def test_auto_checkpoint_keeps_what_fits_and_bounds_a_steps_intermediates():
+    """``checkpoint="auto"`` takes "none" while all steps' intermediates fit the budget, then
+    "chunk" while a chunk's do, then "step"; ``step_bytes`` is an upper bound of what reverse
+    mode keeps for one step (the step's VJP residuals, counted by ``jax.eval_shape``), here for
+    smoke around an obstacle and for the fitting flume's eroding body."""
+    from fitting import scenes
+
+    from jaxerode import world
+
+    assert world.auto_checkpoint(10, 5, 2, budget=50) == "none"
+    assert world.auto_checkpoint(10, 6, 2, budget=50) == "chunk"
+    assert world.auto_checkpoint(10, 6, 6, budget=50) == "step"
+    g = je.Grid((16, 16), 1.0 / 16)
+    cfg = je.Config(
+        g,
+        scalars=(je.ScalarField("smoke"),),
+        buoyancy_density="smoke",
+        obstacles=(je.Obstacle("sphere", centre=(0.5, 0.4), size=(0.15,)),),
+        pressure=je.PressureConfig(preconditioner="jacobi"),
+    )
+    params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0)
+    state = je.make_state(cfg, scalars={"smoke": jnp.ones(g.shape)}, dt=0.02)
+    flume = scenes.parse(scenes.flume(steps=20))
+    for c, s, p in ((cfg, state, params), (flume.config, flume.state, flume.params)):
+        vjp = jax.eval_shape(lambda s, p, c=c: jax.vjp(lambda s, p: je.step(s, p, c), s, p)[1], s, p)
+        kept = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(vjp))
+        assert 0 < kept <= world.step_bytes(c, s), (kept, world.step_bytes(c, s))
+    per = world.step_bytes(cfg, state)
+    assert world.checkpoint_plan(cfg, state, 7) == ("none", 2)
+    n = world.AUTO_BYTES // per + 1  # one step past the budget
+    assert world.checkpoint_plan(cfg, state, n) == ("chunk", int(math.sqrt(n)))
+    with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk', 'step' or 'none', got 'all'"):
+        world.checkpoint_plan(cfg, state, 7, checkpoint="all")
