@@ -23,8 +23,9 @@ Cases (``--list`` prints them):
 * ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
   respect to all Params and the initial smoke field) over the time of the same 10 steps forward
   (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs. The rollout
-  is checkpointed as ``jaxerode.rollout`` does by default (``checkpoint="auto"``, which resolves
-  to ``checkpoint``: ``"none"`` here, no step recomputed); ``grad_over_forward_chunk`` is the same
+  is checkpointed as ``jaxerode.rollout`` does by default (``checkpoint="auto"``; the mode it
+  resolves to is recorded under the ``checkpoint`` key: ``"none"`` here, no step recomputed);
+  ``grad_over_forward_chunk`` is the same
   gradient with ``checkpoint="chunk"`` (chunks of 3 + 3 + 3 + 1 steps, recomputed on the way back),
   timed alongside in alternating order (its compilation in ``first_call_chunk_s``), and
   ``chunk_max_rel_diff`` how far the two gradients differ (largest difference over largest entry,

@@ -70,6 +70,12 @@ def _median_ms(fn, *args, repeats=5):
     return round(1e3 * statistics.median(times), 2)
 
 
+def _has_checkpoint(fn) -> bool:
+    import inspect
+
+    return "checkpoint" in inspect.signature(fn).parameters
+
+
 def rollout(scale: int, steps: int, checkpoint: str) -> dict:
     jax = _jax()
     import equinox as eqx
@@ -88,8 +94,9 @@ def rollout(scale: int, steps: int, checkpoint: str) -> dict:
             params,
             (params.erosion.k * x[0], params.erosion.tau_c * x[1]),
         )
-        # (the default mode is not named, so that the script also runs on older commits)
-        kw = {} if checkpoint == "chunk" else {"checkpoint": checkpoint}
+        # Every mode is named (the default is "auto" now); only commits whose rollout has no
+        # checkpoint argument get none, and there the rollout was chunked.
+        kw = {"checkpoint": checkpoint} if _has_checkpoint(je.rollout) else {}
         out = je.rollout(state, p, cfg, steps, chunk=chunk, **kw)
         return jnp.sum(out.bodies.phi**2)
 

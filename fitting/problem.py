@@ -2,9 +2,9 @@
 rollout and residuals between them.
 
 The rollout is ``jaxerode.rollout`` from the scene's initial state with a fixed step ``dt``, one
-segment per target time, each checkpointed every ``chunk`` steps: reverse-mode memory grows with
-``steps / chunk + chunk`` states rather than ``steps`` (unless ``checkpoint="none"`` keeps every
-step). It runs under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt
+segment per target time. By default no step is recomputed where all the steps' intermediates fit
+``jaxerode.world.AUTO_BYTES``; past that each segment is checkpointed every ``chunk`` steps, so
+reverse-mode memory grows with ``steps / chunk + chunk`` states rather than ``steps``. It runs under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt
 linearise with by default) and ``jax.grad`` (reverse mode, for maps with many entries). Everything here is the differentiated inner loop; topology
 changes are not part of it.
 """
@@ -225,9 +225,9 @@ class Problem(_Objective):
         phi = bodies.phi[t.slot]
         target = jnp.asarray(t.data, phi.dtype)
         scale = math.sqrt(t.weight)
-        world = self.width * h * float(self._scale[t.slot])
+        width = self.width * h * float(self._scale[t.slot])  # the smoothing width in world units
         if t.kind == "silhouette":
-            mask = losses.silhouette(bodies, t.slot, t.camera, world, self.samples)
+            mask = losses.silhouette(bodies, t.slot, t.camera, width, self.samples)
             return scale * losses.silhouette_residual(mask, target)
         if self.residual == "sdf":
             return scale * losses.sdf_residual(phi, target, self.band * h) / h
@@ -235,7 +235,7 @@ class Problem(_Objective):
             return scale * losses.occupancy_residual(phi, target, self.width * h)
         points, areas = self._surface_points[i]
         r = losses.surface_residual(
-            phi, bodies, t.slot, jnp.asarray(points, phi.dtype), target, world, jnp.asarray(areas, phi.dtype)
+            phi, bodies, t.slot, jnp.asarray(points, phi.dtype), target, width, jnp.asarray(areas, phi.dtype)
         )
         # in body cells, root-mean-square over the target's surface
         return scale * r / (h * float(self._scale[t.slot]) * math.sqrt(float(np.sum(areas))))

@@ -6,7 +6,8 @@
 * :class:`Params` is a pytree of every constant a user may fit: gravity, buoyancy, viscosity, each
   field's diffusion coefficient and source. Everything in Params can be differentiated.
 
-``step(state, params, config)`` advances one time step; ``rollout`` scans it, checkpointed in chunks.
+``step(state, params, config)`` advances one time step; ``rollout`` scans it, checkpointed as far as
+memory requires.
 Units: SI-like and consistent (length, time, and scalar units of the user's choosing); velocities
 are length/time, kappa and nu length^2/time, sources (scalar units)/time.
 """
@@ -629,10 +630,13 @@ def make_step(config: Config):
 
 
 CHECKPOINTS = ("chunk", "step", "none")
-# Reverse-mode intermediates of one step per fluid or body cell, in float64: a bound on what
-# benchmarks/gradient_profile.py measured (1.2 KB on the 2D flume, 2.5 KB on the 3D one at 32^3;
-# tests/test_grid.py checks it on two steps). Half of it in float32.
+# Reverse-mode intermediates of one step per fluid or body cell, in float64, and what each scalar
+# field past the first adds: an estimate above what benchmarks/gradient_profile.py measured (1.2 KB
+# on the 2D flume, 2.5 KB on the 3D one at 32^3) and what tests/test_grid.py counts on three
+# set-ups (the most per field: 8 fields with viscosity and MacCormack advection, 3.6 KB per cell).
+# Half of it in float32.
 BYTES_PER_CELL_STEP = 3072
+BYTES_PER_CELL_FIELD = 512
 # What ``checkpoint="auto"`` lets reverse mode keep of the steps' intermediates (bytes).
 AUTO_BYTES = 512 * 2**20
 
@@ -644,21 +648,26 @@ def choices(names) -> str:
 
 
 def step_bytes(config: Config, state: State) -> int:
-    """An upper estimate (bytes) of the intermediates reverse mode keeps for one step of ``state``
-    (``BYTES_PER_CELL_STEP`` per fluid and body cell, scaled to the state's float size)."""
+    """An estimate (bytes, meant to be high) of the intermediates reverse mode keeps for one step of
+    ``state``: ``BYTES_PER_CELL_STEP`` per fluid and body cell plus ``BYTES_PER_CELL_FIELD`` per
+    fluid cell and scalar field past the first, scaled to the state's float size. Per example: under
+    ``jax.vmap`` the batch multiplies it."""
     cells = math.prod(config.grid.shape)
+    per_cell = BYTES_PER_CELL_STEP + BYTES_PER_CELL_FIELD * max(0, len(config.scalars) - 1)
+    total = cells * per_cell
     if state.bodies is not None:
-        cells += math.prod(state.bodies.phi.shape)
-    return cells * BYTES_PER_CELL_STEP * jnp.dtype(state.pressure.dtype).itemsize // 8
+        total += math.prod(state.bodies.phi.shape) * BYTES_PER_CELL_STEP
+    return total * jnp.dtype(state.pressure.dtype).itemsize // 8
 
 
 def auto_checkpoint(per_step: int, n_steps: int, chunk: int, budget: int = AUTO_BYTES) -> str:
     """The checkpoint mode ``rollout(checkpoint="auto")`` takes: ``"none"`` where ``n_steps`` steps'
     intermediates (``per_step`` bytes each) fit in ``budget`` bytes, else ``"chunk"`` where a chunk's
-    do, else ``"step"``."""
+    do, else ``"step"`` (one step a chunk is ``"chunk"``: checkpointing the step again would keep
+    no less and recompute it twice)."""
     if n_steps * per_step <= budget:
         return "none"
-    return "chunk" if chunk * per_step <= budget else "step"
+    return "chunk" if chunk == 1 or chunk * per_step <= budget else "step"
 
 
 def checkpoint_plan(
@@ -685,9 +694,9 @@ def rollout(
     observe=None,
     checkpoint: str = "auto",
 ):
-    """Take ``n_steps`` steps with ``lax.scan``, checkpointed every ``chunk`` steps.
+    """Take ``n_steps`` steps with ``lax.scan``; what reverse mode keeps is ``checkpoint``'s choice.
 
-    The outer scan keeps one state per chunk and the backward pass recomputes each chunk
+    With checkpoints the outer scan keeps one state per chunk and the backward pass recomputes each chunk
     (``jax.checkpoint``). With ``checkpoint="chunk"`` the recomputed chunk holds every intermediate
     of its steps at once (fastest where a step's intermediates are small); with ``"step"`` each step
     is checkpointed too, so reverse-mode memory is ``n_steps / chunk + chunk`` states plus the
@@ -696,7 +705,9 @@ def rollout(
     with ``n_steps``; ``chunk`` is ignored). ``"auto"`` (the default) takes the first of ``"none"``,
     ``"chunk"`` and ``"step"`` whose intermediates fit in ``AUTO_BYTES`` by the estimate of
     ``step_bytes`` (``auto_checkpoint``): in ``benchmarks/fluid.py``'s 10-step gradient at 128^2
-    that is ``"none"``, which took 0.80 to 0.83 of the time of ``"chunk"`` (``benchmarks/README.md``).
+    that is ``"none"``, which took 0.80 to 0.83 of the time of ``"chunk"`` with semi-Lagrangian
+    advection (``benchmarks/README.md``). The budget is per call and per example: a loss that sums
+    several rollouts, or a ``jax.vmap`` over a batch, keeps that much for each.
     (A step's own checkpoints, around the interpolation's hat weights and the level set's
     Runge-Kutta stages, recompute in every mode.) The mode changes only what reverse mode keeps
     and recomputes: values and derivatives agree to roundoff.

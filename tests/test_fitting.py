@@ -281,6 +281,9 @@ def test_stops_and_errors():
         Problem(scene, ["erosion.k"], [target], checkpoint="all")
     # the small flume keeps every step's intermediates; a 3D flume at 64^3 checkpoints every step
     assert Problem(scene, ["erosion.k"], [target])._mode(5) == "none"
+    # 200 steps of it pass the budget (3 MB a step), a chunk of them does not
+    long = Problem(scene, ["erosion.k"], [Target(2.0, 0, "sdf", target.data)])
+    assert [mode for _, _, mode in long._plan] == ["chunk"]
     kept = Problem(scene, ["erosion.k"], [target], checkpoint="none", chunk=7)
     assert [(mode, chunk) for _, chunk, mode in kept._plan] == [("none", 0)]
     big = scenes.parse(scenes.flume3d(1000))

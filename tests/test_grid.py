@@ -174,7 +174,9 @@ def test_rollout_equals_repeated_steps_and_observes_every_step():
     ref = state
     for _ in range(7):
         ref = step(ref, params)
-    out, obs = jax.jit(lambda s: je.rollout(s, params, cfg, 7, chunk=3, observe=lambda s: s.t))(state)
+    out, obs = jax.jit(
+        lambda s: je.rollout(s, params, cfg, 7, chunk=3, observe=lambda s: s.t, checkpoint="chunk")
+    )(state)
     np.testing.assert_allclose(out.scalars["smoke"], ref.scalars["smoke"], atol=1e-12)
     np.testing.assert_allclose(out.u[1], ref.u[1], atol=1e-12)
     np.testing.assert_allclose(obs, 0.02 * np.arange(1, 8), atol=1e-12)
@@ -326,9 +328,11 @@ def test_every_public_function_and_class_has_a_docstring():
 
 def test_auto_checkpoint_keeps_what_fits_and_bounds_a_steps_intermediates():
     """``checkpoint="auto"`` takes "none" while all steps' intermediates fit the budget, then
-    "chunk" while a chunk's do, then "step"; ``step_bytes`` is an upper bound of what reverse
-    mode keeps for one step (the step's VJP residuals, counted by ``jax.eval_shape``), here for
-    smoke around an obstacle and for the fitting flume's eroding body."""
+    "chunk" while a chunk's do, then "step"; ``step_bytes`` is above what reverse mode keeps for
+    one step (the step's VJP residuals, counted by ``jax.eval_shape``), here for smoke around an
+    obstacle, for eight fields with viscosity and MacCormack advection, and for the fitting
+    flume's eroding body."""
+    import equinox as eqx
     from fitting import scenes
 
     from jaxerode import world
@@ -336,6 +340,7 @@ def test_auto_checkpoint_keeps_what_fits_and_bounds_a_steps_intermediates():
     assert world.auto_checkpoint(10, 5, 2, budget=50) == "none"
     assert world.auto_checkpoint(10, 6, 2, budget=50) == "chunk"
     assert world.auto_checkpoint(10, 6, 6, budget=50) == "step"
+    assert world.auto_checkpoint(60, 6, 1, budget=50) == "chunk"  # a step a chunk: never "step"
     g = je.Grid((16, 16), 1.0 / 16)
     cfg = je.Config(
         g,
@@ -346,12 +351,30 @@ def test_auto_checkpoint_keeps_what_fits_and_bounds_a_steps_intermediates():
     )
     params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0)
     state = je.make_state(cfg, scalars={"smoke": jnp.ones(g.shape)}, dt=0.02)
+    names = [f"f{i}" for i in range(8)]
+    many = je.Config(
+        g,
+        scalars=tuple(je.ScalarField(n) for n in names),
+        buoyancy_density="f0",
+        viscosity=True,
+        advection="maccormack",
+        pressure=je.PressureConfig(preconditioner="jacobi"),
+    )
+    many_params = je.make_params(many, gravity=[0.0, -1.0], buoyancy_density=-1.0, viscosity=1e-3)
+    many_state = je.make_state(many, scalars={n: jnp.ones(g.shape) for n in names}, dt=0.02)
     flume = scenes.parse(scenes.flume(steps=20))
-    for c, s, p in ((cfg, state, params), (flume.config, flume.state, flume.params)):
+    setups = (
+        (cfg, state, params),
+        (many, many_state, many_params),
+        (flume.config, flume.state, flume.params),
+    )
+    for c, s, p in setups:
         vjp = jax.eval_shape(lambda s, p, c=c: jax.vjp(lambda s, p: je.step(s, p, c), s, p)[1], s, p)
         kept = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(vjp))
         assert 0 < kept <= world.step_bytes(c, s), (kept, world.step_bytes(c, s))
     per = world.step_bytes(cfg, state)
+    single = eqx.tree_at(lambda s: s.pressure, state, state.pressure.astype(jnp.float32))
+    assert world.step_bytes(cfg, single) == per // 2
     assert world.checkpoint_plan(cfg, state, 7) == ("none", 2)
     n = world.AUTO_BYTES // per + 1  # one step past the budget
     assert world.checkpoint_plan(cfg, state, n) == ("chunk", int(math.sqrt(n)))

@@ -148,7 +148,7 @@ def test_gradient_wrt_particle_radius():
     def loss(r):
         p = je.make_params(cfg, gravity=GRAVITY, sediment={**SED, "radius": r}, body_speed=[0.0, -0.02])
         s = eqx_state(state)
-        out = je.rollout(s, p, cfg, 12, chunk=4)
+        out = je.rollout(s, p, cfg, 12, chunk=4, checkpoint="chunk")
         y = cfg.grid.cell_centres()[..., 1]
         return jnp.sum(out.scalars["sediment"] * y) + 100.0 * jnp.sum(
             B.heaviside(out.bodies.phi[0], 2 * hb) * w
