@@ -13,8 +13,10 @@ Commands other than ``scenes`` and ``check`` keep their compiled programs on dis
 (JAX's persistent compilation cache, for the whole process), so running the same scene again
 reuses its largest compilations. The folder is ``$JAXERODE_CACHE``, else
 ``$XDG_CACHE_HOME/jaxerode/xla``, else ``~/.cache/jaxerode/xla``; ``JAXERODE_CACHE=off`` turns it
-off. JAX's own setting (``JAX_COMPILATION_CACHE_DIR``, or ``jax_compilation_cache_dir`` set by a
-program that embeds ``main``) wins, an empty one included.
+off. The folder holds at most ``$JAXERODE_CACHE_MAX_MB`` MiB (default 2048; ``none``: no limit); past
+that JAX deletes the programs least recently used. JAX's own setting (``JAX_COMPILATION_CACHE_DIR``,
+or ``jax_compilation_cache_dir`` set by a program that embeds ``main``) wins, an empty one
+included, and then the size limit is JAX's too.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ import os
 import sys
 
 PROG = "jaxerode"
+# The compilation cache's size limit (MiB) where JAXERODE_CACHE_MAX_MB sets none: without one the
+# folder grows with every scene, grid and JAX version a user ever ran.
+CACHE_MAX_MB = 2048
 
 
 def _positive_int(text: str) -> int:
@@ -98,6 +103,26 @@ def cache_dir(environ=None) -> str | None:
     return os.path.join(base, "jaxerode", "xla")
 
 
+def cache_max_bytes(environ=None) -> int:
+    """The size limit (bytes) of the on-disk compilation cache for ``environ`` (default
+    ``os.environ``): ``JAXERODE_CACHE_MAX_MB`` MiB, a positive number, or ``none`` for no limit (-1,
+    JAX's value for it); ``CACHE_MAX_MB`` when unset. A bad value raises ValueError naming the
+    variable and the value."""
+    env = os.environ if environ is None else environ
+    text = env.get("JAXERODE_CACHE_MAX_MB", "").strip()
+    if not text:
+        return CACHE_MAX_MB * 2**20
+    if text.lower() == "none":
+        return -1
+    try:
+        mb = float(text)
+    except ValueError:
+        mb = float("nan")
+    if not mb > 0 or mb == float("inf"):
+        raise ValueError(f"JAXERODE_CACHE_MAX_MB must be a positive number of MiB or 'none', got {text!r}")
+    return max(1, int(mb * 2**20))
+
+
 def _use_compile_cache() -> None:
     import jax
 
@@ -106,8 +131,10 @@ def _use_compile_cache() -> None:
         return
     path = cache_dir()
     if path is not None:
+        limit = cache_max_bytes()
         # JAX checks the folder when it first writes: an unwritable one only costs the cache
         # (JAX warns), never the run.
+        jax.config.update("jax_compilation_cache_max_size", limit)
         jax.config.update("jax_compilation_cache_dir", path)
 
 
@@ -127,7 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     # Every command that simulates (run, and plug-ins such as fit) gains from the cache; these two
     # only compile programs under JAX's one-second threshold for keeping one.
     if args.command not in ("scenes", "check"):
-        _use_compile_cache()
+        try:
+            _use_compile_cache()
+        except ValueError as e:  # a bad JAXERODE_CACHE_MAX_MB, before any work
+            return _fail(e, 2)
     try:
         if args.command == "scenes":
             for name in builtin_scenes():

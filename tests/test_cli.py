@@ -332,6 +332,27 @@ def test_compile_cache_folder_from_the_environment(tmp_path, monkeypatch):
     assert cli.cache_dir({"JAXERODE_CACHE": " "}) is None
 
 
+def test_compile_cache_size_limit_from_the_environment(tiny, tmp_path):
+    """``JAXERODE_CACHE_MAX_MB`` sets the cache's size limit (MiB, ``none``: JAX's -1); a value that
+    is not a positive number is a one-line error that names the variable, before any work."""
+    assert cli.cache_max_bytes({}) == cli.CACHE_MAX_MB * 2**20 == 2**31
+    assert cli.cache_max_bytes({"JAXERODE_CACHE_MAX_MB": " 64 "}) == 64 * 2**20
+    assert cli.cache_max_bytes({"JAXERODE_CACHE_MAX_MB": "0.5"}) == 2**19
+    assert cli.cache_max_bytes({"JAXERODE_CACHE_MAX_MB": "None"}) == -1
+    for bad in ("-3", "0", "abc", "inf", "nan"):
+        with pytest.raises(ValueError, match=f"JAXERODE_CACHE_MAX_MB must be .*got '{bad}'"):
+            cli.cache_max_bytes({"JAXERODE_CACHE_MAX_MB": bad})
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAXERODE_CACHE=str(tmp_path / "cache"), JAXERODE_CACHE_MAX_MB="lots")
+    cmd = [sys.executable, "-m", "jaxerode", "run", tiny, "--out", str(tmp_path / "out"), "--quiet"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "jaxerode: error: JAXERODE_CACHE_MAX_MB must be a positive number of MiB or 'none', got 'lots'"
+    ]
+    assert not (tmp_path / "out").exists() and not (tmp_path / "cache").exists()
+
+
 def _files(folder):
     return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, fs in os.walk(folder) for f in fs)
 
@@ -357,6 +378,7 @@ def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_
     import jax
 
     chosen = jax.config.jax_compilation_cache_dir
+    chosen_size = jax.config.jax_compilation_cache_max_size
     assert chosen
     monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
     cli._use_compile_cache()
@@ -369,10 +391,13 @@ def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_
         cli._use_compile_cache()
         assert jax.config.jax_compilation_cache_dir is None
         monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
+        monkeypatch.setenv("JAXERODE_CACHE_MAX_MB", "300")
         cli._use_compile_cache()
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "elsewhere")
+        assert jax.config.jax_compilation_cache_max_size == 300 * 2**20
     finally:
         jax.config.update("jax_compilation_cache_dir", chosen)
+        jax.config.update("jax_compilation_cache_max_size", chosen_size)
 
 
 def test_check_and_scenes_commands(capsys):
