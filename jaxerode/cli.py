@@ -16,12 +16,14 @@ reuses its largest compilations. The folder is ``$JAXERODE_CACHE``, else
 off. The folder holds at most ``$JAXERODE_CACHE_MAX_MB`` MiB (default 2048; ``none``: no limit); past
 that JAX deletes the programs least recently used. JAX's own setting (``JAX_COMPILATION_CACHE_DIR``,
 or ``jax_compilation_cache_dir`` set by a program that embeds ``main``) wins, an empty one
-included, and then the size limit is JAX's too.
+included, and then the size limit is JAX's too; so does a size limit JAX was given
+(``JAX_COMPILATION_CACHE_MAX_SIZE``, or ``jax_compilation_cache_max_size`` set by that program).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -117,8 +119,8 @@ def cache_max_bytes(environ=None) -> int:
     try:
         mb = float(text)
     except ValueError:
-        mb = float("nan")
-    if not mb > 0 or mb == float("inf"):
+        mb = 0.0
+    if not 0 < mb < math.inf:  # NaN fails too
         raise ValueError(f"JAXERODE_CACHE_MAX_MB must be a positive number of MiB or 'none', got {text!r}")
     return max(1, int(mb * 2**20))
 
@@ -132,9 +134,15 @@ def _use_compile_cache() -> None:
     path = cache_dir()
     if path is not None:
         limit = cache_max_bytes()
+        # A limit JAX was given (JAX_COMPILATION_CACHE_MAX_SIZE, or set by the embedding program)
+        # wins, as its folder does; -1, its default, is taken for unset.
+        if (
+            jax.config.jax_compilation_cache_max_size == -1
+            and "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ
+        ):
+            jax.config.update("jax_compilation_cache_max_size", limit)
         # JAX checks the folder when it first writes: an unwritable one only costs the cache
         # (JAX warns), never the run.
-        jax.config.update("jax_compilation_cache_max_size", limit)
         jax.config.update("jax_compilation_cache_dir", path)
 
 

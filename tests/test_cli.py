@@ -395,6 +395,11 @@ def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_
         cli._use_compile_cache()
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "elsewhere")
         assert jax.config.jax_compilation_cache_max_size == 300 * 2**20
+        # a limit JAX was given stays
+        jax.config.update("jax_compilation_cache_dir", None)
+        jax.config.update("jax_compilation_cache_max_size", 12345)
+        cli._use_compile_cache()
+        assert jax.config.jax_compilation_cache_max_size == 12345
     finally:
         jax.config.update("jax_compilation_cache_dir", chosen)
         jax.config.update("jax_compilation_cache_max_size", chosen_size)
