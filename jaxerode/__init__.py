@@ -7,6 +7,7 @@ in docstrings refer to that paper.
 from . import bodies, levelset, simulate
 from .bodies import Bodies, BodySettings, add_body, mass_properties
 from .boundary import Side, closed_box, periodic_box
+from .cache import use_compile_cache
 from .frame import Frame
 from .fluid.pressure import PressureConfig
 from .grid import Grid
@@ -45,5 +46,6 @@ __all__ = [
     "rollout",
     "simulate",
     "step",
+    "use_compile_cache",
 ]
 __version__ = "0.1.0"

@@ -23,14 +23,12 @@ included, and then the size limit is JAX's too; so does a size limit JAX was giv
 from __future__ import annotations
 
 import argparse
-import math
-import os
 import sys
 
+# The first three are re-exported: plug-ins and the tests read the command's settings here.
+from .cache import CACHE_MAX_MB, cache_dir, cache_max_bytes, use_compile_cache  # noqa: F401
+
 PROG = "jaxerode"
-# The compilation cache's size limit (MiB) where JAXERODE_CACHE_MAX_MB sets none: without one the
-# folder grows with every scene, grid and JAX version a user ever ran.
-CACHE_MAX_MB = 2048
 
 
 def _positive_int(text: str) -> int:
@@ -87,63 +85,9 @@ def _plugins() -> list:
     return found
 
 
-def cache_dir(environ=None) -> str | None:
-    """The absolute folder of the on-disk compilation cache for ``environ`` (default
-    ``os.environ``), or None when ``JAXERODE_CACHE`` is ``off`` or empty.
-
-    ``JAXERODE_CACHE`` may start with ``~`` and may be relative (to the working directory now); a
-    relative ``XDG_CACHE_HOME`` is ignored, as the XDG specification asks. Surrounding spaces are
-    dropped. ``~`` is the user's home, whatever ``environ`` holds."""
-    env = os.environ if environ is None else environ
-    path = env.get("JAXERODE_CACHE")
-    if path is not None:
-        path = path.strip()
-        return None if path.lower() in ("", "off") else os.path.abspath(os.path.expanduser(path))
-    base = os.path.expanduser(env.get("XDG_CACHE_HOME", "").strip())
-    if not os.path.isabs(base):
-        base = os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "jaxerode", "xla")
-
-
-def cache_max_bytes(environ=None) -> int:
-    """The size limit (bytes) of the on-disk compilation cache for ``environ`` (default
-    ``os.environ``): ``JAXERODE_CACHE_MAX_MB`` MiB, a positive number, or ``none`` for no limit (-1,
-    JAX's value for it); ``CACHE_MAX_MB`` when unset. A bad value raises ValueError naming the
-    variable and the value."""
-    env = os.environ if environ is None else environ
-    text = env.get("JAXERODE_CACHE_MAX_MB", "").strip()
-    if not text:
-        return CACHE_MAX_MB * 2**20
-    if text.lower() == "none":
-        return -1
-    try:
-        mb = float(text)
-    except ValueError:
-        mb = 0.0
-    if not 0 < mb < math.inf:  # NaN fails too
-        raise ValueError(f"JAXERODE_CACHE_MAX_MB must be a positive number of MiB or 'none', got {text!r}")
-    return max(1, int(mb * 2**20))
-
-
 def _use_compile_cache() -> None:
-    import jax
-
-    # JAX_COMPILATION_CACHE_DIR or the embedding program chose (an empty string: no cache).
-    if jax.config.jax_compilation_cache_dir is not None:
-        return
-    path = cache_dir()
-    if path is not None:
-        limit = cache_max_bytes()
-        # A limit JAX was given (JAX_COMPILATION_CACHE_MAX_SIZE, or set by the embedding program)
-        # wins, as its folder does; -1, its default, is taken for unset.
-        if (
-            jax.config.jax_compilation_cache_max_size == -1
-            and "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ
-        ):
-            jax.config.update("jax_compilation_cache_max_size", limit)
-        # JAX checks the folder when it first writes: an unwritable one only costs the cache
-        # (JAX warns), never the run.
-        jax.config.update("jax_compilation_cache_dir", path)
+    # The command's folder and limit, unless JAX was given its own (see the module's docstring).
+    use_compile_cache()
 
 
 def _fail(message: str, status: int) -> int:

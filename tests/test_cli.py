@@ -9,6 +9,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -400,6 +401,41 @@ def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_
         jax.config.update("jax_compilation_cache_max_size", 12345)
         cli._use_compile_cache()
         assert jax.config.jax_compilation_cache_max_size == 12345
+    finally:
+        jax.config.update("jax_compilation_cache_dir", chosen)
+        jax.config.update("jax_compilation_cache_max_size", chosen_size)
+
+
+def test_python_api_turns_on_the_commands_cache(tmp_path, monkeypatch):
+    """``je.use_compile_cache``: the command's folder and limit from Python, a folder JAX was
+    given kept unless one is passed, and a bad limit refused before anything changes."""
+    import jax
+
+    chosen = jax.config.jax_compilation_cache_dir
+    chosen_size = jax.config.jax_compilation_cache_max_size
+    assert chosen  # the test session's cache
+    monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "env"))
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_MAX_SIZE", raising=False)
+    try:
+        assert je.use_compile_cache() == chosen
+        assert jax.config.jax_compilation_cache_dir == chosen
+        for bad in (0, -1.0, math.nan, "64", True):
+            with pytest.raises(ValueError, match=r"use_compile_cache: max_mb .*" + re.escape(repr(bad))):
+                je.use_compile_cache(tmp_path / "no", max_mb=bad)
+        assert jax.config.jax_compilation_cache_dir == chosen
+        assert je.use_compile_cache("~/jx", max_mb=0.5) == os.path.join(os.path.expanduser("~"), "jx")
+        assert jax.config.jax_compilation_cache_dir == os.path.join(os.path.expanduser("~"), "jx")
+        assert jax.config.jax_compilation_cache_max_size == 2**19
+        je.use_compile_cache(tmp_path / "p", max_mb=math.inf)
+        assert jax.config.jax_compilation_cache_max_size == -1
+        # JAX unconfigured: the command's folder (JAXERODE_CACHE) and limit (JAXERODE_CACHE_MAX_MB).
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.setenv("JAXERODE_CACHE_MAX_MB", "7")
+        assert je.use_compile_cache() == str(tmp_path / "env")
+        assert jax.config.jax_compilation_cache_max_size == 7 * 2**20
+        jax.config.update("jax_compilation_cache_dir", "")  # JAX told to keep no cache
+        assert je.use_compile_cache() is None
+        assert jax.config.jax_compilation_cache_dir == ""
     finally:
         jax.config.update("jax_compilation_cache_dir", chosen)
         jax.config.update("jax_compilation_cache_max_size", chosen_size)
