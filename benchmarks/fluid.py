@@ -20,6 +20,10 @@ Cases (``--list`` prints them):
 * ``smoke2d_128_sl``, ``smoke2d_256_sl``, ``smoke3d_64_sl``: semi-Lagrangian advection, side by side
   with PhiFlow when it is importable (``peer_*`` keys).
 * ``smoke2d_128_mc``, ``smoke2d_256_mc``, ``smoke3d_64_mc``: jaxerode's default MacCormack advection.
+* ``moving2d_256_sl``, ``moving3d_64_sl``: the semi-Lagrangian cases with the sphere moving along x
+  at ``MOVING_SPEED``, so that its distance, the face fractions and the pressure solver's
+  coefficients and multigrid hierarchy are computed every step, as for any moving obstacle or
+  changing body (a still obstacle's are hoisted out of the rollout's loop). No target and no peer.
 * ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
   respect to all Params and the initial smoke field) over the time of the same 10 steps forward
   (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs. The rollout
@@ -91,8 +95,9 @@ RTOL = 1e-5
 GRAD_STEPS = 10
 
 
-def _case(kind, n, ndim, advection, target, quick, peer=False, peer_quick=True):
+def _case(kind, n, ndim, advection, target, quick, peer=False, peer_quick=True, moving=False):
     return {
+        "moving": moving,
         "kind": kind,
         "n": n,
         "ndim": ndim,
@@ -115,7 +120,12 @@ CASES = {
     "smoke2d_256_mc": _case("smoke", 256, 2, MC, 12.0, quick=False),
     "smoke3d_64_sl": _case("smoke", 64, 3, SL, 40.0, quick=False, peer=True),
     "smoke3d_64_mc": _case("smoke", 64, 3, MC, 40.0, quick=False),
+    # The sphere moving (no target of the issue's): its fields, the face fractions and the
+    # pressure hierarchy are per-step work, as for every moving obstacle and eroding body.
+    "moving2d_256_sl": _case("smoke", 256, 2, SL, None, quick=False, moving=True),
+    "moving3d_64_sl": _case("smoke", 64, 3, SL, None, quick=False, moving=True),
 }
+MOVING_SPEED = 0.05  # length / time along +x: 0.0125 cells per step at 64^3, 0.75 cells in 60 steps
 
 
 def source_mask(n: int, ndim: int):
@@ -145,7 +155,14 @@ def jaxerode_setup(spec):
         grid,
         boundaries=je.closed_box(ndim),
         scalars=(je.ScalarField("smoke", diffuse=False),),
-        obstacles=(je.Obstacle("sphere", centre=OBSTACLE_CENTRE[:ndim], size=(OBSTACLE_RADIUS,)),),
+        obstacles=(
+            je.Obstacle(
+                "sphere",
+                centre=OBSTACLE_CENTRE[:ndim],
+                size=(OBSTACLE_RADIUS,),
+                velocity=(MOVING_SPEED,) + (0.0,) * (ndim - 1) if spec.get("moving") else None,
+            ),
+        ),
         advection=spec["advection"],
         buoyancy_density="smoke",
         pressure=je.PressureConfig(rtol=RTOL),
@@ -624,7 +641,12 @@ def main(argv=None) -> int:
             value = row.get("ms_per_step")
             if "peer_ms_per_step" in row and value:
                 row["peer_over_jaxerode"] = round(row["peer_ms_per_step"] / value, 2)
-        row["meets_target"] = value is not None and value < spec["target"]
+        if spec["target"] is not None:
+            row["meets_target"] = value is not None and value < spec["target"]
+        else:
+            del row["target_ms_per_step"]
+        if spec["moving"]:
+            row["obstacle_speed"] = MOVING_SPEED
         row["pressure_rtol"] = RTOL
         emit(row, machine_info)
     log(f"[{time.perf_counter() - t_start:6.1f} s] done")

@@ -135,6 +135,35 @@ def take(x: jnp.ndarray, axis: int, start: int, stop: int) -> jnp.ndarray:
     return x[tuple(idx)]
 
 
+@jax.custom_jvp
+def materialise(tree):
+    """``tree`` (a pytree of arrays) unchanged, as a buffer of its own in the compiled program.
+
+    XLA on the CPU fuses a chain of cheap elementwise operations into every consumer, so a value
+    read by many kernels (the face fractions of a moving solid, the Poisson coefficients that every
+    multigrid level splits into sub-lattices) is recomputed in each: at 64^3 with a moving sphere
+    that was a third of the step. ``lax.optimization_barrier`` does not stop that fusion on the
+    CPU; the result of a loop whose trip count XLA cannot prove is a buffer. The loop runs once (or
+    twice where the first entry is NaN) and never changes a value. Derivatives pass through as
+    the identity. Not for values a rollout's loop could hoist (a still obstacle's): XLA does not
+    hoist the loop.
+    """
+    x = jax.tree.leaves(tree)[0].reshape(-1)[0]
+    trips = jnp.where(jnp.isnan(x), 2, 1).astype(jnp.int32)
+
+    def body(carry):
+        k, t = carry
+        # A select XLA cannot fold (k is never above 1): the loop must copy its carry once.
+        return k + 1, jax.tree.map(lambda a: jnp.where(k > 1, jnp.zeros_like(a), a), t)
+
+    return jax.lax.while_loop(lambda c: c[0] < trips, body, (jnp.asarray(0, jnp.int32), tree))[1]
+
+
+@materialise.defjvp
+def _materialise_jvp(primals, tangents):
+    return materialise(primals[0]), tangents[0]
+
+
 def interior(x: jnp.ndarray, skip: int | None = None) -> jnp.ndarray:
     """Strip the ghost layer from every axis except ``skip``."""
     idx = tuple(slice(None) if a == skip else slice(1, -1) for a in range(x.ndim))

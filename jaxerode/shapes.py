@@ -205,7 +205,12 @@ class Obstacle:
         if self.moving:
             c = jnp.asarray(self.centre, x.dtype) + t * jnp.asarray(self.velocity, x.dtype)
             rot = rotation_matrix(t * jnp.asarray(self.angular_velocity, x.dtype), self.ndim)
-            local = (x - c) @ rot.astype(x.dtype)  # rows times R == R^T (x - c): into the body frame
+            # R^T (x - c), into the body frame, as sums of products: a matrix product with an inner
+            # axis of 2 or 3 compiled to a slow CPU dot (5 ms for the cell centres at 64^3).
+            d = x - c
+            rot = rot.astype(x.dtype)
+            n = self.ndim
+            local = jnp.stack([sum(d[..., j] * rot[j, i] for j in range(n)) for i in range(n)], axis=-1)
         else:
             # Free of t, so XLA hoists a still obstacle's fields out of a rollout's loop.
             local = x - jnp.asarray(self.centre, x.dtype)

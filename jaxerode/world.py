@@ -28,7 +28,7 @@ from . import boundary as bc
 from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_conservative, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
-from .grid import Grid, cells_to_faces
+from .grid import Grid, cells_to_faces, materialise
 from .phenomena import acid as acid_law
 from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
@@ -406,12 +406,20 @@ def obstacle_fields(config: Config, t, dtype, bodies: solid.Bodies | None = None
     # loop; the barriers keep it from also constant-folding them from the coordinates (at 128^3 that
     # doubled the compile time, 11 to 22 s, and added 0.8 GB).
     phi = jnp.min(distances(jax.lax.optimization_barrier(g.cell_centres(dtype))), axis=0)
+    if bodies is None and not any(ob.moving for ob in config.obstacles):
+        return phi, tuple(jnp.zeros(g.face_shape(a), dtype) for a in range(g.ndim))
+    # With one solid every face takes its velocity: no distances at the faces (at 64^3 with one
+    # moving sphere they were a fifth of the step).
+    single = len(config.obstacles) + (0 if bodies is None else bodies.capacity) == 1
     u_solid = []
     for a in range(g.ndim):
         xf = jax.lax.optimization_barrier(g.face_centres(a, dtype))
         vels = [ob.velocity_at(xf, t)[..., a][None] for ob in config.obstacles]
         if bodies is not None:
             vels.append(solid.rigid_velocity(bodies, xf)[..., a])
+        if single:
+            u_solid.append(vels[0][0])
+            continue
         nearest = jnp.argmin(distances(xf), axis=0)
         u_solid.append(jnp.take_along_axis(jnp.concatenate(vels), nearest[None], axis=0)[0])
     return phi, tuple(u_solid)
@@ -440,7 +448,12 @@ def step(state: State, params: Params, config: Config) -> State:
     if bodies is not None and config.bodies.rigid_motion:
         bodies = solid.move_frames(bodies, dt)
     solid_phi, u_solid = obstacle_fields(config, t_new, dtype, bodies)
+    # Solids that move or change make the projection's set-up per-step work, which XLA would
+    # otherwise recompute in every kernel that reads it; a still one's it hoists out of the loop.
+    changing = bodies is not None or any(ob.moving for ob in config.obstacles)
     fractions = fluid_fractions(g, bcs, solid_phi, dtype)
+    if changing:
+        fractions = materialise(fractions)
     flux_u = tuple(f * u + (1.0 - f) * us for f, u, us in zip(fractions, state.u, u_solid))
 
     # Advection.
@@ -511,7 +524,7 @@ def step(state: State, params: Params, config: Config) -> State:
     # Pressure projection; the warm start is last step's pressure in the new step's units.
     share = 0.5 if config.pressure_predictor else 1.0
     q0 = share * state.pressure * dt / params.density
-    u, q, pstats = project(u, g, bcs, fractions, u_solid, q0, config.pressure)
+    u, q, pstats = project(u, g, bcs, fractions, u_solid, q0, config.pressure, keep_buffers=changing)
     pressure = q * params.density / (share * jnp.where(dt > 0, dt, 1.0))
 
     # Diffusion of each field.

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import jaxerode as je
-from jaxerode.boundary import pad_cells, pad_face
+from jaxerode.boundary import fix_normal_velocity, pad_cells, pad_face
 from jaxerode.fluid.advect import velocity_on_layout
-from jaxerode.grid import divergence, laplacian, sample, sample_displaced, weighted_slices
+from jaxerode.fluid.pressure import fluid_fractions, project
+from jaxerode.grid import divergence, laplacian, materialise, sample, sample_displaced, weighted_slices
 
 
 @pytest.mark.parametrize("periodic", [False, True])
@@ -105,6 +106,49 @@ def test_weighted_slices_and_its_transpose_equal_plain_slicing():
     np.testing.assert_allclose(hess(prim), hess(plain), rtol=1e-12, atol=1e-13)
     with pytest.raises(ValueError, match=r"start \(2, 0, 0\)"):
         weighted_slices(x, [(2, 0, 0)], (1.0,), shape)
+
+
+def test_materialise_is_the_identity_in_value_and_derivative():
+    """``grid.materialise`` returns its pytree bit for bit (also with a NaN first entry, where its
+    loop runs twice), under jit and vmap, and passes tangents and cotangents through unchanged."""
+    x = jnp.linspace(-1.0, 2.0, 24).reshape(4, 6)
+    tree = {"a": x, "b": (x[0] * 3.0, jnp.arange(5))}
+    out = jax.jit(materialise)(tree)
+    assert jax.tree.structure(out) == jax.tree.structure(tree)
+    for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(tree)):
+        np.testing.assert_array_equal(got, want)
+    bad = x.at[0, 0].set(jnp.nan)
+    np.testing.assert_array_equal(jax.jit(materialise)(bad), bad)  # NaN == NaN for this check
+    np.testing.assert_array_equal(jax.vmap(materialise)(bad), bad)
+    f = lambda y: jnp.sum(jnp.sin(materialise(y * y)))
+    np.testing.assert_allclose(jax.grad(f)(x), 2.0 * x * jnp.cos(x * x), rtol=1e-12)
+    t = jnp.cos(x)
+    _, tangent = jax.jvp(materialise, (x,), (t,))
+    np.testing.assert_array_equal(tangent, t)
+
+
+def test_projection_with_kept_buffers_equals_the_plain_one():
+    """A moving obstacle's projection (``keep_buffers=True``, which ``step`` picks for solids that
+    move or change) gives the plain projection's velocity and pressure, and its gradient."""
+    g = je.Grid((16, 16), 1.0 / 16)
+    ob = je.Obstacle("sphere", centre=(0.45, 0.5), size=(0.2,), velocity=(0.3, 0.0))
+    cfg = je.Config(g, boundaries=je.closed_box(2), obstacles=(ob,))
+    phi, u_solid = je.world.obstacle_fields(cfg, 0.1, jnp.float64)
+    fr = fluid_fractions(g, cfg.boundaries, phi, jnp.float64)
+    u = tuple(jnp.sin(3.0 * jnp.arange(272.0).reshape(s)) for s in ((17, 16), (16, 17)))
+    u = fix_normal_velocity(u, g, cfg.boundaries)
+    q0 = jnp.zeros(g.shape)
+
+    def run(keep, scale):
+        frs = tuple(f * scale for f in fr)
+        return project(u, g, cfg.boundaries, frs, u_solid, q0, cfg.pressure, keep_buffers=keep)
+
+    (u1, q1, s1), (u0, q0_, s0) = run(True, 1.0), run(False, 1.0)
+    assert int(s1["num_steps"]) == int(s0["num_steps"]) > 0
+    for a, b in zip((*u1, q1), (*u0, q0_)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    loss = lambda keep: jax.grad(lambda c: jnp.sum(run(keep, c)[0][0] ** 2))(1.0)
+    np.testing.assert_allclose(loss(True), loss(False), rtol=1e-10)
 
 
 def test_linear_sampling_is_exact_for_linear_fields_and_cubic_for_cubics_in_the_interior():

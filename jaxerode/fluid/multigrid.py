@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..boundary import Boundaries
-from ..grid import Grid, take
+from ..grid import Grid, materialise, take
 
 
 def coarsen_weights(grid: Grid, weights):
@@ -73,8 +73,9 @@ def _offset(qp, axis: int, side: int):
     ]
 
 
-def _stencil(grid: Grid, weights, dirichlet=None):
-    """``stencil_operator`` and its off-diagonal coefficients ``((lo_a, hi_a) per axis)``."""
+def _stencil(grid: Grid, weights, dirichlet=None, keep_buffers=False):
+    """``stencil_operator`` and its off-diagonal coefficients ``((lo_a, hi_a) per axis)``;
+    ``keep_buffers``: the coefficients are materialised (``grid.materialise``)."""
     diag = 0
     lo_hi = []
     for a, w in enumerate(weights):
@@ -95,6 +96,8 @@ def _stencil(grid: Grid, weights, dirichlet=None):
     for a, (lo, hi) in enumerate(lo_hi):
         p = grid.periodic[a]
         coeffs.append((lo * keep * _neighbour(keep, a, -1, p), hi * keep * _neighbour(keep, a, 1, p)))
+    if keep_buffers:
+        diag, keep, coeffs = materialise((diag, keep, coeffs))
 
     def apply(q):
         # One padded copy read at 2d + 1 offsets: XLA materialises it once, where shifting q
@@ -108,15 +111,16 @@ def _stencil(grid: Grid, weights, dirichlet=None):
     return apply, diag, keep, coeffs
 
 
-def stencil_operator(grid: Grid, weights, dirichlet=None):
+def stencil_operator(grid: Grid, weights, dirichlet=None, keep_buffers=False):
     """The operator ``q -> -div(w grad q)`` in stencil form, its diagonal and the mask of free cells.
 
     ``A q = diag q - sum_a (lo_a q[i-1] + hi_a q[i+1])`` with ``lo_a = w_a[i] / h_a^2`` and
     ``hi_a = w_a[i+1] / h_a^2``. Cells whose diagonal vanishes (inside solids) and ``dirichlet``
     cells (held at q = 0) are identity rows whose neighbours see q = 0; the faces into a Dirichlet
-    cell keep their weight in its neighbours' diagonals.
+    cell keep their weight in its neighbours' diagonals. ``keep_buffers``: see ``_stencil`` (for
+    weights that change every step).
     """
-    apply, diag, keep, _ = _stencil(grid, weights, dirichlet)
+    apply, diag, keep, _ = _stencil(grid, weights, dirichlet, keep_buffers)
     return apply, diag, keep
 
 
@@ -288,6 +292,7 @@ def vcycle_preconditioner(
     smoother: str | None = None,
     coarse_sweeps: int | None = None,
     min_cells: int = 4,
+    keep_buffers: bool = False,
 ):
     """Return ``r -> z``, one V-cycle from a zero guess on ``-div(w grad q) z = r``.
 
@@ -296,7 +301,10 @@ def vcycle_preconditioner(
     colour masks: the reference, twice the work) or ``"jacobi"`` (damped).
     ``coarse_sweeps``: sweeps on the coarsest grid (default 4 n Jacobi sweeps, at most 200, or n
     Gauss-Seidel sweeps on its n cells a side, masked). The coarsest grid has at least
-    ``min_cells`` cells a side.
+    ``min_cells`` cells a side. ``keep_buffers``: each level's coefficients are materialised once
+    (``grid.materialise``), where XLA would recompute them from the weights in every kernel that
+    reads them; for weights that change every step (moving solids), not for still ones, whose
+    hierarchy XLA hoists out of a rollout.
     """
     if smoother is None:
         smoother = "rbgs"
@@ -308,7 +316,7 @@ def vcycle_preconditioner(
     for level, g in enumerate(grids):
         if level > 0:
             w = coarsen_weights(grids[level - 1], w)
-        apply, diag, _, coeffs = _stencil(g, w)
+        apply, diag, _, coeffs = _stencil(g, w, keep_buffers=keep_buffers)
         inv = 1.0 / diag
         split = None
         if smoother == "jacobi":

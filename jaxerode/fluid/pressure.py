@@ -92,7 +92,7 @@ def face_weights(grid: Grid, bcs: Boundaries, fractions):
     return tuple(f * boundary_face_mask(grid, bcs, a, f.dtype) for a, f in enumerate(fractions))
 
 
-def poisson(grid: Grid, bcs: Boundaries, weights, dirichlet=None):
+def poisson(grid: Grid, bcs: Boundaries, weights, dirichlet=None, keep_buffers=False):
     """The operator ``q -> -div(w grad q)``, its diagonal and the mask of free cells, with identity
     rows where the diagonal vanishes (cells inside solids) or where ``dirichlet`` holds q at 0.
 
@@ -100,7 +100,7 @@ def poisson(grid: Grid, bcs: Boundaries, weights, dirichlet=None):
     (their weight is zeroed here), beyond an open side the pressure is 0.
     """
     weights = tuple(w * boundary_face_mask(grid, bcs, a, w.dtype) for a, w in enumerate(weights))
-    return multigrid.stencil_operator(grid, weights, dirichlet)
+    return multigrid.stencil_operator(grid, weights, dirichlet, keep_buffers)
 
 
 def project(
@@ -112,6 +112,7 @@ def project(
     q0,
     config: PressureConfig,
     dirichlet=None,
+    keep_buffers: bool = False,
 ):
     """Make ``u_star`` divergence free (equation of continuity) with the given obstacles.
 
@@ -121,13 +122,15 @@ def project(
         u_solid: MAC velocity of the solids (length/time), used where a face is (partly) solid.
         q0: warm start for ``q = p dt / rho`` (length^2/time); the result does not depend on it.
         config: tolerance, iteration cap and preconditioner.
+        keep_buffers: materialise the operator's and the preconditioner's coefficients once
+            (``multigrid.vcycle_preconditioner``): for solids that move or change every step.
 
     Returns:
         ``(u, q, stats)`` with ``stats = {"num_steps", "residual"}`` (``residual``: the true
         residual relative to that of the warm start); ``u`` equals ``u_solid`` on fully solid faces.
     """
     weights = face_weights(grid, bcs, fractions)
-    apply, diag, fluid = poisson(grid, bcs, weights, dirichlet)
+    apply, diag, fluid = poisson(grid, bcs, weights, dirichlet, keep_buffers)
     # Increment form: apply the warm start's gradient first and solve for the correction from zero.
     # The same projection, but the divergence left behind carries the roundoff of the correction
     # (eps ||A|| ||dq||) instead of that of the whole pressure, which in float32 at 256^2 stalled
@@ -152,7 +155,9 @@ def project(
         operator = apply
 
     if config.preconditioner == "multigrid":
-        precond = multigrid.vcycle_preconditioner(grid, bcs, weights, fluid, config.smoothing)
+        precond = multigrid.vcycle_preconditioner(
+            grid, bcs, weights, fluid, config.smoothing, keep_buffers=keep_buffers
+        )
     elif config.preconditioner == "jacobi":
         precond = lambda r: r / diag
     else:
