@@ -80,3 +80,28 @@ def emit(row: dict, machine_info: dict) -> None:
     """Print one result line on stdout: ``row`` with the checkout's commit (``code``) and the
     machine's description added."""
     print(json.dumps({**row, "code": code_version(), "machine": machine_info}), flush=True)
+
+
+def load_against(path: str):
+    """The ``jaxerode`` package of another checkout at ``path``, copied and imported as
+    ``jaxerode_against`` (so both versions run in one process), and that checkout's commit
+    (``+dirty`` with uncommitted changes). Exits with a message where the package is missing or
+    imports itself by name (only relative imports can be aliased)."""
+    import atexit
+    import importlib
+    import pathlib
+    import re
+    import shutil
+    import tempfile
+
+    src = pathlib.Path(path, "jaxerode")
+    if not (src / "__init__.py").exists():
+        raise SystemExit(f"--against: no jaxerode package in {path}")
+    for f in src.rglob("*.py"):
+        if re.search(r"^\s*(from|import) jaxerode\b", f.read_text(), re.MULTILINE):
+            raise SystemExit(f"--against: {f} imports jaxerode by name; only relative imports can be aliased")
+    root = tempfile.mkdtemp(prefix="jaxerode-against-")
+    atexit.register(shutil.rmtree, root, True)
+    shutil.copytree(src, pathlib.Path(root, "jaxerode_against"))
+    sys.path.insert(0, root)
+    return importlib.import_module("jaxerode_against"), code_version(path)

@@ -178,30 +178,14 @@ def interleaved(fns, inputs, rounds, per_call=1):
 
 @functools.cache
 def _load_other(path):
-    """The ``jaxerode`` package of another checkout, imported as ``jaxerode_against``, and that
-    checkout's commit (``+dirty`` with uncommitted changes)."""
-    import atexit
+    """The projection module of another checkout's ``jaxerode`` (``common.load_against``) and
+    that checkout's commit."""
     import importlib
-    import pathlib
-    import re
-    import shutil
-    import tempfile
 
-    from common import code_version
+    from common import load_against
 
-    src = pathlib.Path(path, "jaxerode")
-    if not (src / "__init__.py").exists():
-        raise SystemExit(f"--against: no jaxerode package in {path}")
-    for f in src.rglob("*.py"):
-        if re.search(r"^\s*(from|import) jaxerode\b", f.read_text(), re.MULTILINE):
-            raise SystemExit(f"--against: {f} imports jaxerode by name; only relative imports can be aliased")
-    root = tempfile.mkdtemp(prefix="jaxerode-against-")
-    atexit.register(shutil.rmtree, root, True)
-    shutil.copytree(src, pathlib.Path(root, "jaxerode_against"))
-    sys.path.insert(0, root)
-    module = importlib.import_module("jaxerode_against.fluid.pressure")
-    version = code_version(path)
-    return module, version
+    _, version = load_against(path)
+    return importlib.import_module("jaxerode_against.fluid.pressure"), version
 
 
 def compare_checkout(pargs, args):
