@@ -23,7 +23,8 @@ Cases (``--list`` prints them):
 * ``moving2d_256_sl``, ``moving3d_64_sl``: the semi-Lagrangian cases with the sphere moving along x
   at ``MOVING_SPEED``, so that its distance, the face fractions and the pressure solver's
   coefficients and multigrid hierarchy are computed every step, as for any moving obstacle or
-  changing body (a still obstacle's are hoisted out of the rollout's loop). No target and no peer.
+  changing body (a still obstacle's are hoisted out of the rollout's loop). No target and no peer;
+  their lines carry ``obstacle_speed`` and no ``target_ms_per_step`` or ``meets_target``.
 * ``grad_128_sl``: the time of ``jax.grad`` of the total smoke after 10 steps at 128x128 (with
   respect to all Params and the initial smoke field) over the time of the same 10 steps forward
   (``grad_over_forward``), semi-Lagrangian, with the PhiFlow ratio where PhiFlow runs. The rollout
@@ -54,7 +55,7 @@ Usage::
 
 Targets (2-core CPU): 2D 128x128 under 4 ms per step, 256x256 under 12 ms, 3D 64^3 under 40 ms,
 the gradient through 10 steps under 3x the forward run. Each line carries its target and a
-``meets_target`` boolean.
+``meets_target`` boolean (the moving-sphere cases excepted: they have no target).
 
 Main keys: ``ms_per_step`` (median; ``_min``/``_max`` over the chunks), ``pressure_iterations`` and
 ``pressure_residual`` (PCG of the last timed step; ``pressure_converged`` is residual <= 1e-5),
@@ -120,8 +121,8 @@ CASES = {
     "smoke2d_256_mc": _case("smoke", 256, 2, MC, 12.0, quick=False),
     "smoke3d_64_sl": _case("smoke", 64, 3, SL, 40.0, quick=False, peer=True),
     "smoke3d_64_mc": _case("smoke", 64, 3, MC, 40.0, quick=False),
-    # The sphere moving (no target of the issue's): its fields, the face fractions and the
-    # pressure hierarchy are per-step work, as for every moving obstacle and eroding body.
+    # The sphere moving (no speed target): its fields, the face fractions and the pressure
+    # hierarchy are per-step work, as for every moving obstacle and eroding body.
     "moving2d_256_sl": _case("smoke", 256, 2, SL, None, quick=False, moving=True),
     "moving3d_64_sl": _case("smoke", 64, 3, SL, None, quick=False, moving=True),
 }

@@ -57,10 +57,12 @@ def main(argv=None) -> int:
 
     other, other_code = load_against(os.path.abspath(args.against)) if args.against else (None, None)
     known = jaxerode.scene.builtin_scenes()
+    names = args.scenes.split(",")
+    unknown = [n for n in names if n not in known]
+    if unknown:  # before any work, so no run stops half-way
+        p.error(f"unknown scenes {unknown}; built-in: {', '.join(known)}")
     info_machine = machine()
-    for name in args.scenes.split(","):
-        if name not in known:
-            p.error(f"unknown scene {name!r}; built-in: {', '.join(known)}")
+    for name in names:
         log(f"{name} ...")
         row = {"case": name, "load_avg_1min_before": load_avg()}
         t0 = time.perf_counter()
@@ -79,8 +81,7 @@ def main(argv=None) -> int:
             if k in times:
                 row[prefix + "ms_per_step"] = round(statistics.median(times[k]), 3)
                 row[prefix + "ms_per_step_min"] = round(min(times[k]), 3)
-                if not prefix:
-                    row["ms_per_step_max"] = round(max(times[k]), 3)
+                row[prefix + "ms_per_step_max"] = round(max(times[k]), 3)
         if other is not None:
             row["against_code"] = other_code
             row["against_over_this"] = round(row["against_ms_per_step"] / row["ms_per_step"], 3)

@@ -42,7 +42,7 @@ def _megabytes_to_bytes(mb: float) -> int:
     (without a name: the callers add it) for anything but a positive number."""
     number = isinstance(mb, numbers.Real) and not isinstance(mb, bool)
     if not (number and mb > 0):  # NaN fails too
-        raise ValueError(f"expected a positive number of MiB, got {mb!r}")
+        raise ValueError(f"must be a positive number of MiB or math.inf, got {mb!r}")
     return -1 if mb == math.inf else max(1, int(mb * 2**20))
 
 
@@ -68,17 +68,19 @@ def cache_max_bytes(environ=None) -> int:
         ) from None
 
 
-def use_compile_cache(path=None, max_mb: float | None = None) -> str | None:
+def use_compile_cache(path: str | os.PathLike | None = None, max_mb: float | None = None) -> str | None:
     """Keep this process's compiled programs on disk, as the ``jaxerode`` command does, and return
     the folder in use (None: no cache).
 
     Args:
         path: the folder; default: the command's (``cache_dir``), unless JAX already has one
             (``JAX_COMPILATION_CACHE_DIR``, or ``jax_compilation_cache_dir`` set by the program),
-            which is then kept, an empty one (no cache) included. A path given here replaces it.
-        max_mb: the folder's size limit in MiB (``math.inf``: none); default
-            ``$JAXERODE_CACHE_MAX_MB``, else ``CACHE_MAX_MB``, unless JAX was given a limit
-            (``JAX_COMPILATION_CACHE_MAX_SIZE``, or ``jax_compilation_cache_max_size``), which is kept.
+            which is then kept, an empty one (no cache) included. A path given here replaces it;
+            an empty one is an error.
+        max_mb: the folder's size limit in MiB (``math.inf``: none), applied whichever folder is
+            used; default ``$JAXERODE_CACHE_MAX_MB``, else ``CACHE_MAX_MB``, unless JAX has a
+            folder or a limit of its own already (``JAX_COMPILATION_CACHE_MAX_SIZE``, or
+            ``jax_compilation_cache_max_size``), which is then kept.
 
     Call it before the first compilation: JAX opens its cache when it first compiles. An unwritable
     folder costs only the cache (JAX warns when it first writes). Raises ValueError naming the
@@ -86,21 +88,27 @@ def use_compile_cache(path=None, max_mb: float | None = None) -> str | None:
     """
     import jax
 
+    limit = None
     if max_mb is not None:
         try:
             limit = _megabytes_to_bytes(max_mb)
         except ValueError as e:
             raise ValueError(f"use_compile_cache: max_mb {e}") from None
+    if path is not None:
+        path = os.fspath(path)
+        if not path.strip():
+            raise ValueError(f"use_compile_cache: path must name a folder, got {path!r}")
+        path = os.path.abspath(os.path.expanduser(path))
+    if path is None and jax.config.jax_compilation_cache_dir is not None:
+        if limit is not None:
+            jax.config.update("jax_compilation_cache_max_size", limit)
+        return jax.config.jax_compilation_cache_dir or None
     if path is None:
-        if jax.config.jax_compilation_cache_dir is not None:
-            return jax.config.jax_compilation_cache_dir or None
         path = cache_dir()
         if path is None:
             return None
-    else:
-        path = os.path.abspath(os.path.expanduser(os.fspath(path)))
-    if max_mb is None:
-        limit = cache_max_bytes()
+    if limit is None:
+        limit = cache_max_bytes()  # a bad JAXERODE_CACHE_MAX_MB is an error even where JAX's wins
         # -1, JAX's default, is taken for unset.
         if jax.config.jax_compilation_cache_max_size != -1 or "JAX_COMPILATION_CACHE_MAX_SIZE" in os.environ:
             limit = None

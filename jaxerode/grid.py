@@ -141,15 +141,19 @@ def materialise(tree):
 
     XLA on the CPU fuses a chain of cheap elementwise operations into every consumer, so a value
     read by many kernels (the face fractions of a moving solid, the Poisson coefficients that every
-    multigrid level splits into sub-lattices) is recomputed in each: at 64^3 with a moving sphere
-    that was a third of the step. ``lax.optimization_barrier`` does not stop that fusion on the
-    CPU; the result of a loop whose trip count XLA cannot prove is a buffer. The loop runs once (or
-    twice where the first entry is NaN) and never changes a value. Derivatives pass through as
-    the identity. Not for values a rollout's loop could hoist (a still obstacle's): XLA does not
-    hoist the loop.
+    multigrid level splits into sub-lattices) is recomputed in each (``benchmarks/fluid.py``'s
+    moving-sphere cases, ``docs/architecture.md``). ``lax.optimization_barrier`` does not stop that
+    fusion on the CPU; the result of a loop whose trip count XLA cannot prove is a buffer. The loop
+    runs once (twice where the first entry is NaN) and never changes a value. Derivatives pass
+    through as the identity. Under ``vmap`` with a batched first leaf every leaf comes out batched.
+    Not for values a rollout's loop could hoist (a still obstacle's): XLA does not hoist the loop.
+    Other backends get ``tree`` as it is (measured on the CPU only).
     """
-    x = jax.tree.leaves(tree)[0].reshape(-1)[0]
-    trips = jnp.where(jnp.isnan(x), 2, 1).astype(jnp.int32)
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.size(x) > 0]
+    if not leaves or jax.default_backend() != "cpu":
+        return tree
+    first = jnp.ravel(jnp.asarray(leaves[0]))[0]
+    trips = jnp.where(jnp.isnan(first), 2, 1).astype(jnp.int32)
 
     def body(carry):
         k, t = carry

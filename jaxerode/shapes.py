@@ -206,7 +206,7 @@ class Obstacle:
             c = jnp.asarray(self.centre, x.dtype) + t * jnp.asarray(self.velocity, x.dtype)
             rot = rotation_matrix(t * jnp.asarray(self.angular_velocity, x.dtype), self.ndim)
             # R^T (x - c), into the body frame, as sums of products: a matrix product with an inner
-            # axis of 2 or 3 compiled to a slow CPU dot (5 ms for the cell centres at 64^3).
+            # axis of 2 or 3 compiles to a CPU dot kernel of its own, slow beside fused arithmetic.
             d = x - c
             rot = rot.astype(x.dtype)
             n = self.ndim

@@ -408,8 +408,8 @@ def obstacle_fields(config: Config, t, dtype, bodies: solid.Bodies | None = None
     phi = jnp.min(distances(jax.lax.optimization_barrier(g.cell_centres(dtype))), axis=0)
     if bodies is None and not any(ob.moving for ob in config.obstacles):
         return phi, tuple(jnp.zeros(g.face_shape(a), dtype) for a in range(g.ndim))
-    # With one solid every face takes its velocity: no distances at the faces (at 64^3 with one
-    # moving sphere they were a fifth of the step).
+    # With one solid every face takes its velocity: no distances at the faces, which cost a
+    # signed-distance evaluation (or a body sample) per face layout and step.
     single = len(config.obstacles) + (0 if bodies is None else bodies.capacity) == 1
     u_solid = []
     for a in range(g.ndim):
@@ -450,7 +450,9 @@ def step(state: State, params: Params, config: Config) -> State:
     solid_phi, u_solid = obstacle_fields(config, t_new, dtype, bodies)
     # Solids that move or change make the projection's set-up per-step work, which XLA would
     # otherwise recompute in every kernel that reads it; a still one's it hoists out of the loop.
-    changing = bodies is not None or any(ob.moving for ob in config.obstacles)
+    changing = any(ob.moving for ob in config.obstacles) or (
+        bodies is not None and (config.bodies.rigid_motion or config.moves_surfaces)
+    )
     fractions = fluid_fractions(g, bcs, solid_phi, dtype)
     if changing:
         fractions = materialise(fractions)

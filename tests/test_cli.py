@@ -407,24 +407,33 @@ def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_
 
 
 def test_python_api_turns_on_the_commands_cache(tmp_path, monkeypatch):
-    """``je.use_compile_cache``: the command's folder and limit from Python, a folder JAX was
-    given kept unless one is passed, and a bad limit refused before anything changes."""
+    """``jaxerode.use_compile_cache``: the command's folder and limit from Python, a folder JAX was
+    given kept unless one is passed (a limit passed applies to it), and bad arguments refused
+    before anything changes."""
     import jax
 
     chosen = jax.config.jax_compilation_cache_dir
     chosen_size = jax.config.jax_compilation_cache_max_size
     assert chosen  # the test session's cache
+    monkeypatch.setenv("HOME", str(tmp_path))
     monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "env"))
     monkeypatch.delenv("JAX_COMPILATION_CACHE_MAX_SIZE", raising=False)
     try:
         assert je.use_compile_cache() == chosen
         assert jax.config.jax_compilation_cache_dir == chosen
+        assert jax.config.jax_compilation_cache_max_size == chosen_size
         for bad in (0, -1.0, math.nan, "64", True):
             with pytest.raises(ValueError, match=r"use_compile_cache: max_mb .*" + re.escape(repr(bad))):
                 je.use_compile_cache(tmp_path / "no", max_mb=bad)
+        for bad in ("", "  "):
+            with pytest.raises(ValueError, match=r"use_compile_cache: path .*" + re.escape(repr(bad))):
+                je.use_compile_cache(bad)
         assert jax.config.jax_compilation_cache_dir == chosen
-        assert je.use_compile_cache("~/jx", max_mb=0.5) == os.path.join(os.path.expanduser("~"), "jx")
-        assert jax.config.jax_compilation_cache_dir == os.path.join(os.path.expanduser("~"), "jx")
+        assert jax.config.jax_compilation_cache_max_size == chosen_size
+        assert je.use_compile_cache(max_mb=3) == chosen  # JAX's folder kept, the limit applied
+        assert jax.config.jax_compilation_cache_max_size == 3 * 2**20
+        assert je.use_compile_cache("~/jx", max_mb=0.5) == str(tmp_path / "jx")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jx")
         assert jax.config.jax_compilation_cache_max_size == 2**19
         je.use_compile_cache(tmp_path / "p", max_mb=math.inf)
         assert jax.config.jax_compilation_cache_max_size == -1

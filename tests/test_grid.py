@@ -110,21 +110,38 @@ def test_weighted_slices_and_its_transpose_equal_plain_slicing():
 
 def test_materialise_is_the_identity_in_value_and_derivative():
     """``grid.materialise`` returns its pytree bit for bit (also with a NaN first entry, where its
-    loop runs twice), under jit and vmap, and passes tangents and cotangents through unchanged."""
+    loop runs twice, and with integer, boolean and empty leaves), under jit and vmap, keeps its loop
+    in the compiled program, and passes tangents and cotangents through unchanged."""
     x = jnp.linspace(-1.0, 2.0, 24).reshape(4, 6)
-    tree = {"a": x, "b": (x[0] * 3.0, jnp.arange(5))}
+    tree = {"a": x, "b": (x[0] * 3.0, jnp.arange(5), x > 0, jnp.zeros((0, 3)))}
     out = jax.jit(materialise)(tree)
     assert jax.tree.structure(out) == jax.tree.structure(tree)
     for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(tree)):
+        assert got.dtype == want.dtype
         np.testing.assert_array_equal(got, want)
+    assert jax.jit(materialise)({}) == {}
+    assert " while(" in jax.jit(materialise).lower(x).compile().as_text()  # not folded away
     bad = x.at[0, 0].set(jnp.nan)
     np.testing.assert_array_equal(jax.jit(materialise)(bad), bad)  # NaN == NaN for this check
     np.testing.assert_array_equal(jax.vmap(materialise)(bad), bad)
     f = lambda y: jnp.sum(jnp.sin(materialise(y * y)))
     np.testing.assert_allclose(jax.grad(f)(x), 2.0 * x * jnp.cos(x * x), rtol=1e-12)
     t = jnp.cos(x)
-    _, tangent = jax.jvp(materialise, (x,), (t,))
+    primal, tangent = jax.jvp(materialise, (x,), (t,))
+    np.testing.assert_array_equal(primal, x)
     np.testing.assert_array_equal(tangent, t)
+
+
+def test_one_solid_takes_its_velocity_everywhere_as_the_nearest_solid_rule_gives():
+    """With a single moving obstacle every face takes its velocity without face distances; the
+    rule for several solids (the nearest one's velocity) gives the same field for two copies."""
+    g = je.Grid((12, 10), 1.0 / 12)
+    ob = je.Obstacle("sphere", centre=(0.45, 0.5), size=(0.2,), velocity=(0.3, -0.1), angular_velocity=2.0)
+    one = je.world.obstacle_fields(je.Config(g, obstacles=(ob,)), 0.1, jnp.float64)
+    two = je.world.obstacle_fields(je.Config(g, obstacles=(ob, ob)), 0.1, jnp.float64)
+    for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two)):
+        np.testing.assert_array_equal(a, b)
+    assert float(jnp.max(jnp.abs(one[1][0]))) > 0.1  # the velocities are not all zero
 
 
 def test_projection_with_kept_buffers_equals_the_plain_one():
