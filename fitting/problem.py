@@ -4,9 +4,10 @@ rollout and residuals between them.
 The rollout is ``jaxerode.rollout`` from the scene's initial state with a fixed step ``dt``, one
 segment per target time. By default no step is recomputed where all the steps' intermediates fit
 ``jaxerode.world.AUTO_BYTES``; past that each segment is checkpointed every ``chunk`` steps, so
-reverse-mode memory grows with ``steps / chunk + chunk`` states rather than ``steps``. It runs under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt
-linearise with by default) and ``jax.grad`` (reverse mode, for maps with many entries). Everything here is the differentiated inner loop; topology
-changes are not part of it.
+reverse-mode memory grows with ``steps / chunk + chunk`` states rather than ``steps``. It runs
+under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt linearise with by
+default) and ``jax.grad`` (reverse mode, for maps with many entries). Everything here is the
+differentiated inner loop; topology changes are not part of it.
 """
 
 from __future__ import annotations

@@ -59,13 +59,11 @@ def cache_max_bytes(environ=None) -> int:
         return -1
     try:
         mb = float(text)
-        if mb == math.inf:
-            raise ValueError
-        return _megabytes_to_bytes(mb)
     except ValueError:
-        raise ValueError(
-            f"JAXERODE_CACHE_MAX_MB must be a positive number of MiB or 'none', got {text!r}"
-        ) from None
+        mb = math.nan
+    if not 0 < mb < math.inf:  # NaN fails too; no limit is spelled 'none'
+        raise ValueError(f"JAXERODE_CACHE_MAX_MB must be a positive number of MiB or 'none', got {text!r}")
+    return _megabytes_to_bytes(mb)
 
 
 def use_compile_cache(path: str | os.PathLike | None = None, max_mb: float | None = None) -> str | None:
@@ -108,10 +106,11 @@ def use_compile_cache(path: str | os.PathLike | None = None, max_mb: float | Non
         if path is None:
             return None
     if limit is None:
-        limit = cache_max_bytes()  # a bad JAXERODE_CACHE_MAX_MB is an error even where JAX's wins
+        from_env = cache_max_bytes()  # checked even where JAX's own limit wins
         # -1, JAX's default, is taken for unset.
-        if jax.config.jax_compilation_cache_max_size != -1 or "JAX_COMPILATION_CACHE_MAX_SIZE" in os.environ:
-            limit = None
+        jax_has_limit = jax.config.jax_compilation_cache_max_size != -1
+        if not jax_has_limit and "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ:
+            limit = from_env
     if limit is not None:
         jax.config.update("jax_compilation_cache_max_size", limit)
     jax.config.update("jax_compilation_cache_dir", path)

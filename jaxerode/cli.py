@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-# The first three are re-exported: plug-ins and the tests read the command's settings here.
+# Re-exported: plug-ins and the tests read the command's settings here.
 from .cache import CACHE_MAX_MB, cache_dir, cache_max_bytes, use_compile_cache  # noqa: F401
 
 PROG = "jaxerode"
@@ -85,11 +85,6 @@ def _plugins() -> list:
     return found
 
 
-def _use_compile_cache() -> None:
-    # The command's folder and limit, unless JAX was given its own (see the module's docstring).
-    use_compile_cache()
-
-
 def _fail(message: str, status: int) -> int:
     # One line, whatever the message: a shell user or a log reader gets the cause, not a trace.
     print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
@@ -107,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     # only compile programs under JAX's one-second threshold for keeping one.
     if args.command not in ("scenes", "check"):
         try:
-            _use_compile_cache()
+            use_compile_cache()  # the command's folder and limit unless JAX has its own
         except ValueError as e:  # a bad JAXERODE_CACHE_MAX_MB, before any work
             return _fail(e, 2)
     try:

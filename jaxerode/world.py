@@ -187,6 +187,13 @@ class Config:
         """Whether the step moves the bodies' level sets (a normal speed or a phenomenon acts)."""
         return self.moves_surfaces_by_flow or (self.bodies is not None and self.acid is not None)
 
+    @property
+    def solids_change(self) -> bool:
+        """Whether an obstacle moves or the bodies move rigidly or change shape: the solids'
+        fields and the pressure solver's set-up are then per-step work, not loop invariants."""
+        bodies_change = self.bodies is not None and (self.bodies.rigid_motion or self.moves_surfaces)
+        return bodies_change or any(ob.moving for ob in self.obstacles)
+
 
 class Params(eqx.Module):
     """Every constant a user may fit (all differentiable).
@@ -448,11 +455,9 @@ def step(state: State, params: Params, config: Config) -> State:
     if bodies is not None and config.bodies.rigid_motion:
         bodies = solid.move_frames(bodies, dt)
     solid_phi, u_solid = obstacle_fields(config, t_new, dtype, bodies)
-    # Solids that move or change make the projection's set-up per-step work, which XLA would
-    # otherwise recompute in every kernel that reads it; a still one's it hoists out of the loop.
-    changing = any(ob.moving for ob in config.obstacles) or (
-        bodies is not None and (config.bodies.rigid_motion or config.moves_surfaces)
-    )
+    # Changing solids make the fractions and the projection's set-up per-step work, which XLA
+    # would otherwise recompute in every kernel that reads it; still ones it hoists out of the loop.
+    changing = config.solids_change
     fractions = fluid_fractions(g, bcs, solid_phi, dtype)
     if changing:
         fractions = materialise(fractions)

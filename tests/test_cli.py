@@ -382,24 +382,24 @@ def test_compile_cache_is_written_read_back_and_jaxs_own_setting_kept(tiny, tmp_
     chosen_size = jax.config.jax_compilation_cache_max_size
     assert chosen
     monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
-    cli._use_compile_cache()
+    cli.use_compile_cache()
     assert jax.config.jax_compilation_cache_dir == chosen
     # With JAX unconfigured: 'off' leaves it so, a folder is set (only the setting is checked
     # here; the session's cache is put back before anything compiles).
     try:
         jax.config.update("jax_compilation_cache_dir", None)
         monkeypatch.setenv("JAXERODE_CACHE", "off")
-        cli._use_compile_cache()
+        cli.use_compile_cache()
         assert jax.config.jax_compilation_cache_dir is None
         monkeypatch.setenv("JAXERODE_CACHE", str(tmp_path / "elsewhere"))
         monkeypatch.setenv("JAXERODE_CACHE_MAX_MB", "300")
-        cli._use_compile_cache()
+        cli.use_compile_cache()
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "elsewhere")
         assert jax.config.jax_compilation_cache_max_size == 300 * 2**20
         # a limit JAX was given stays
         jax.config.update("jax_compilation_cache_dir", None)
         jax.config.update("jax_compilation_cache_max_size", 12345)
-        cli._use_compile_cache()
+        cli.use_compile_cache()
         assert jax.config.jax_compilation_cache_max_size == 12345
     finally:
         jax.config.update("jax_compilation_cache_dir", chosen)

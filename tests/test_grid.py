@@ -166,6 +166,11 @@ def test_projection_with_kept_buffers_equals_the_plain_one():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(b))))
     loss = lambda keep: jax.grad(lambda c: jnp.sum(run(keep, c)[0][0] ** 2))(1.0)
     np.testing.assert_allclose(loss(True), loss(False), rtol=1e-10)
+    # The buffers are kept: one loop for each level's coefficients (the finest shared by PCG's
+    # operator and the V-cycle), and none without keep_buffers.
+    loops = lambda keep: jax.jit(lambda c: run(keep, c)).lower(1.0).compile().as_text().count(" while(")
+    levels = len(je.fluid.multigrid.levels(g))
+    assert loops(True) - loops(False) == levels
 
 
 def test_linear_sampling_is_exact_for_linear_fields_and_cubic_for_cubics_in_the_interior():

@@ -73,9 +73,10 @@ def _offset(qp, axis: int, side: int):
     ]
 
 
-def _stencil(grid: Grid, weights, dirichlet=None, keep_buffers=False):
-    """``stencil_operator`` and its off-diagonal coefficients ``((lo_a, hi_a) per axis)``;
-    ``keep_buffers``: the coefficients are materialised (``grid.materialise``)."""
+def stencil_parts(grid: Grid, weights, dirichlet=None, keep_buffers=False):
+    """``stencil_operator``'s ``(apply, diag, keep)`` and the off-diagonal coefficients
+    ``((lo_a, hi_a) per axis)`` (1/length^2); ``keep_buffers``: the coefficients are materialised
+    (``grid.materialise``). ``vcycle_preconditioner(fine=...)`` takes it as its finest level."""
     diag = 0
     lo_hi = []
     for a, w in enumerate(weights):
@@ -117,10 +118,10 @@ def stencil_operator(grid: Grid, weights, dirichlet=None, keep_buffers=False):
     ``A q = diag q - sum_a (lo_a q[i-1] + hi_a q[i+1])`` with ``lo_a = w_a[i] / h_a^2`` and
     ``hi_a = w_a[i+1] / h_a^2``. Cells whose diagonal vanishes (inside solids) and ``dirichlet``
     cells (held at q = 0) are identity rows whose neighbours see q = 0; the faces into a Dirichlet
-    cell keep their weight in its neighbours' diagonals. ``keep_buffers``: see ``_stencil`` (for
+    cell keep their weight in its neighbours' diagonals. ``keep_buffers``: see ``stencil_parts`` (for
     weights that change every step).
     """
-    apply, diag, keep, _ = _stencil(grid, weights, dirichlet, keep_buffers)
+    apply, diag, keep, _ = stencil_parts(grid, weights, dirichlet, keep_buffers)
     return apply, diag, keep
 
 
@@ -293,6 +294,7 @@ def vcycle_preconditioner(
     coarse_sweeps: int | None = None,
     min_cells: int = 4,
     keep_buffers: bool = False,
+    fine=None,
 ):
     """Return ``r -> z``, one V-cycle from a zero guess on ``-div(w grad q) z = r``.
 
@@ -304,7 +306,9 @@ def vcycle_preconditioner(
     ``min_cells`` cells a side. ``keep_buffers``: each level's coefficients are materialised once
     (``grid.materialise``), where XLA would recompute them from the weights in every kernel that
     reads them; for weights that change every step (moving solids), not for still ones, whose
-    hierarchy XLA hoists out of a rollout.
+    hierarchy XLA hoists out of a rollout. ``fine``: the finest level's ``stencil_parts`` of the
+    same ``weights`` where the caller has built them already (the operator PCG applies), so that
+    they are not built twice.
     """
     if smoother is None:
         smoother = "rbgs"
@@ -316,7 +320,10 @@ def vcycle_preconditioner(
     for level, g in enumerate(grids):
         if level > 0:
             w = coarsen_weights(grids[level - 1], w)
-        apply, diag, _, coeffs = _stencil(g, w, keep_buffers=keep_buffers)
+        if level == 0 and fine is not None:
+            apply, diag, _, coeffs = fine
+        else:
+            apply, diag, _, coeffs = stencil_parts(g, w, keep_buffers=keep_buffers)
         inv = 1.0 / diag
         split = None
         if smoother == "jacobi":

@@ -129,8 +129,9 @@ def project(
         ``(u, q, stats)`` with ``stats = {"num_steps", "residual"}`` (``residual``: the true
         residual relative to that of the warm start); ``u`` equals ``u_solid`` on fully solid faces.
     """
-    weights = face_weights(grid, bcs, fractions)
-    apply, diag, fluid = poisson(grid, bcs, weights, dirichlet, keep_buffers)
+    weights = face_weights(grid, bcs, fractions)  # ``poisson``'s weights: walls and inflows zeroed
+    stencil = multigrid.stencil_parts(grid, weights, dirichlet, keep_buffers)
+    apply, diag, fluid, _ = stencil
     # Increment form: apply the warm start's gradient first and solve for the correction from zero.
     # The same projection, but the divergence left behind carries the roundoff of the correction
     # (eps ||A|| ||dq||) instead of that of the whole pressure, which in float32 at 256^2 stalled
@@ -155,8 +156,15 @@ def project(
         operator = apply
 
     if config.preconditioner == "multigrid":
+        # The V-cycle's finest level is PCG's operator, unless Dirichlet cells make them differ.
         precond = multigrid.vcycle_preconditioner(
-            grid, bcs, weights, fluid, config.smoothing, keep_buffers=keep_buffers
+            grid,
+            bcs,
+            weights,
+            fluid,
+            config.smoothing,
+            keep_buffers=keep_buffers,
+            fine=stencil if dirichlet is None else None,
         )
     elif config.preconditioner == "jacobi":
         precond = lambda r: r / diag
