@@ -52,6 +52,7 @@ Usage::
     python benchmarks/fluid.py --cases smoke2d_128_sl,grad_128_sl --steps 40
     python benchmarks/fluid.py --no-peer       # jaxerode only
     python benchmarks/fluid.py --peer-python /root/venv-bench/bin/python   # PhiFlow in another venv
+    python benchmarks/fluid.py --cases smoke3d_64_sl --no-peer --against ../other-checkout
 
 Targets (2-core CPU): 2D 128x128 under 4 ms per step, 256x256 under 12 ms, 3D 64^3 under 40 ms,
 the gradient through 10 steps under 3x the forward run. Each line carries its target and a
@@ -64,6 +65,14 @@ Main keys: ``ms_per_step`` (median; ``_min``/``_max`` over the chunks), ``pressu
 compilation included), ``peak_rss_mb`` (the case's own process), ``load_avg_1min_before`` (the
 machine's load when the case started), ``machine``; PhiFlow's values carry a ``peer_`` prefix, and
 ``peer_over_jaxerode`` is the ratio of the two times per step.
+
+``--against CHECKOUT`` (smoke and moving cases; the gradient cases ignore it): that checkout's
+``jaxerode`` (copied and imported as ``jaxerode_against``) runs the same case in the same process,
+the two alternating chunk by chunk from the same start, so that both see the same machine (on a
+shared host, runs in separate processes differed by more than the changes measured). The line adds
+``against_ms_per_step`` (``_min``/``_max``), ``against_first_call_s``,
+``against_pressure_iterations``, ``against_code``, ``against_over_this`` and
+``against_u_max_rel_diff`` (how far the two velocities ended apart); ``peak_rss_mb`` then covers both.
 """
 
 from __future__ import annotations
@@ -79,7 +88,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import emit, load_avg, log, machine, peak_rss_mb  # noqa: E402
+from common import emit, load_against, load_avg, log, machine, peak_rss_mb  # noqa: E402
 
 RESULT_TAG = "@@fluid-bench-result "
 
@@ -145,10 +154,12 @@ def chunk_means(per_step_ms: list[float], chunk: int) -> list[float]:
 
 
 # --- jaxerode -----------------------------------------------------------------------------------
-def jaxerode_setup(spec):
+def jaxerode_setup(spec, je=None):
+    """Config, Params and State of a case, built with the package ``je`` (default ``jaxerode``)."""
     import jax.numpy as jnp
 
-    import jaxerode as je
+    if je is None:
+        import jaxerode as je
 
     n, ndim = spec["n"], spec["ndim"]
     grid = je.Grid((n,) * ndim, 1.0 / n)
@@ -201,33 +212,60 @@ def state_health(state) -> dict:
 def run_jaxerode_smoke(spec, args) -> dict:
     import jax
 
-    import jaxerode as je
+    import jaxerode
 
-    cfg, params, state = jaxerode_setup(spec)
+    versions = {"this": jaxerode}
+    if args.against:
+        versions["against"], against_code = load_against(os.path.abspath(args.against))
     k = args.chunk
-    run = jax.jit(lambda s, p: je.rollout(s, p, cfg, k))
-    t0 = time.perf_counter()
-    state = jax.block_until_ready(run(state, params))
-    compile_s = time.perf_counter() - t0
-    warm_chunks = max(1, -(-args.warmup // k))
-    for _ in range(warm_chunks - 1):
-        state = jax.block_until_ready(run(state, params))
-    times = []
-    for _ in range(max(1, -(-args.steps // k))):
+    runs, states, compile_s = {}, {}, {}
+    for key, je in versions.items():
+        cfg, params, state = jaxerode_setup(spec, je)
+        run = jax.jit(lambda s, p, je=je, cfg=cfg: je.rollout(s, p, cfg, k))
         t0 = time.perf_counter()
         state = jax.block_until_ready(run(state, params))
-        times.append((time.perf_counter() - t0) * 1e3 / k)
+        compile_s[key] = time.perf_counter() - t0
+        for _ in range(max(1, -(-args.warmup // k)) - 1):
+            state = jax.block_until_ready(run(state, params))
+        runs[key], states[key] = functools.partial(run, p=params), state
+    warm_chunks = max(1, -(-args.warmup // k))
+    times = {key: [] for key in versions}
+    for i in range(max(1, -(-args.steps // k))):
+        # with --against the versions alternate chunk by chunk, so both see the same machine
+        for key in list(versions)[:: 1 if i % 2 == 0 else -1]:
+            t0 = time.perf_counter()
+            states[key] = jax.block_until_ready(runs[key](states[key]))
+            times[key].append((time.perf_counter() - t0) * 1e3 / k)
+    state = states["this"]
     out = {
-        "ms_per_step": round(statistics.median(times), 3),
-        "ms_per_step_min": round(min(times), 3),
-        "ms_per_step_max": round(max(times), 3),
-        "timed_steps": len(times) * k,
+        "ms_per_step": round(statistics.median(times["this"]), 3),
+        "ms_per_step_min": round(min(times["this"]), 3),
+        "ms_per_step_max": round(max(times["this"]), 3),
+        "timed_steps": len(times["this"]) * k,
         "warmup_steps": warm_chunks * k,
         "chunk_steps": k,
-        "first_call_s": round(compile_s, 2),
+        "first_call_s": round(compile_s["this"], 2),
         "dtype": str(state.pressure.dtype),
     }
     out.update(state_health(state))
+    if args.against:
+        other = states["against"]
+        out.update(
+            {
+                "against_code": against_code,
+                "against_ms_per_step": round(statistics.median(times["against"]), 3),
+                "against_ms_per_step_min": round(min(times["against"]), 3),
+                "against_ms_per_step_max": round(max(times["against"]), 3),
+                "against_first_call_s": round(compile_s["against"], 2),
+                "against_pressure_iterations": int(other.pressure_iterations),
+                "against_over_this": round(statistics.median(times["against"]) / out["ms_per_step"], 3),
+                # the same steps from the same start: a check that both simulate the same thing
+                "against_u_max_rel_diff": max(
+                    float(abs(a - b).max() / max(float(abs(b).max()), 1e-30))
+                    for a, b in zip(state.u, other.u)
+                ),
+            }
+        )
     return out
 
 
@@ -544,6 +582,8 @@ def run_child(case: str, args, peer: bool, python: str) -> dict:
         str(args.chunk),
     ]
     cmd += ["--warmup", str(args.warmup), "--repeats", str(args.repeats)]
+    if args.against and not peer:
+        cmd += ["--against", args.against]
     if peer:
         cmd.append("--peer-only")
     key = "peer_error" if peer else "error"
@@ -594,12 +634,18 @@ def main(argv=None) -> int:
         "--peer-python", default=sys.executable, help="interpreter that runs PhiFlow (default: this one)"
     )
     p.add_argument("--timeout", type=float, default=1800, help="seconds allowed per case subprocess")
+    p.add_argument(
+        "--against",
+        help="another checkout: its jaxerode runs the smoke cases in the same process, chunk by chunk in turn",
+    )
     p.add_argument("--case", help=argparse.SUPPRESS)
     p.add_argument("--peer-only", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.steps < 1 or args.chunk < 1 or args.warmup < 0 or args.repeats < 1:
         p.error("--steps, --chunk and --repeats must be >= 1 and --warmup >= 0")
 
+    if args.against:
+        load_against(os.path.abspath(args.against))  # a bad path fails here, before any case runs
     if args.list:
         for name, spec in CASES.items():
             print(name, json.dumps(spec))

@@ -14,7 +14,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from .grid import Grid, take
+from .grid import Grid, pad_ghosts, take
 
 KINDS = ("wall", "open", "inflow", "periodic")
 PROFILES = ("uniform", "parabolic")
@@ -146,54 +146,40 @@ def fix_normal_velocity(u: tuple[jnp.ndarray, ...], grid: Grid, bcs: Boundaries)
     return tuple(out)
 
 
-def _pad_axis(x: jnp.ndarray, axis: int, lo: jnp.ndarray, hi: jnp.ndarray) -> jnp.ndarray:
-    return jnp.concatenate([lo, x, hi], axis=axis)
+_COPY = (1.0, 0.0)  # ghost = edge: (scale, constant)
 
 
-def _wrap(x, axis):
-    n = x.shape[axis]
-    return take(x, axis, n - 1, n), take(x, axis, 0, 1)
+def _pad(x: jnp.ndarray, grid: Grid, ghost, gather: bool = True) -> jnp.ndarray:
+    """Pad every axis of ``x`` at once; ``ghost(axis, where)`` gives that end's ``(scale,
+    constant)`` rule, ``ghost = scale * edge + constant``, on a non-periodic axis."""
+    rules = tuple(
+        (True, _COPY, _COPY) if grid.periodic[a] else (False, ghost(a, 0), ghost(a, 1))
+        for a in range(grid.ndim)
+    )
+    return pad_ghosts(x, rules, gather)
 
 
-def pad_cells(x: jnp.ndarray, grid: Grid, bcs: Boundaries, name: str = "") -> jnp.ndarray:
+def pad_cells(
+    x: jnp.ndarray, grid: Grid, bcs: Boundaries, name: str = "", gather: bool = True
+) -> jnp.ndarray:
     """Add a ghost layer to a cell-centred scalar field named ``name``.
 
     Walls and open sides: zero normal gradient (no flux through a wall). Inflows: the inflow value
     of the field at the boundary face (Dirichlet, second order). Periodic sides: wrap.
+    ``gather``: see ``grid.pad_ghosts`` (False for values a rollout's loop should hoist).
     """
-    for a in range(grid.ndim):
-        n = x.shape[a]
-        if grid.periodic[a]:
-            lo, hi = _wrap(x, a)
-        else:
-            ghosts = []
-            for where, inner in ((0, 0), (1, n - 1)):
-                side = bcs[a][where]
-                edge = take(x, a, inner, inner + 1)
-                if side.kind == "inflow":
-                    ghosts.append(2.0 * side.value(name) - edge)
-                else:
-                    ghosts.append(edge)
-            lo, hi = ghosts
-        x = _pad_axis(x, a, lo, hi)
-    return x
+
+    def ghost(a, where):
+        side = bcs[a][where]
+        return (-1.0, 2.0 * side.value(name)) if side.kind == "inflow" else _COPY
+
+    return _pad(x, grid, ghost, gather)
 
 
 def pad_pressure(p: jnp.ndarray, grid: Grid, bcs: Boundaries) -> jnp.ndarray:
     """Ghost layer for the pressure: 0 beyond an open side (Dirichlet), a copy elsewhere (the
     boundary face weight is 0 there, so its value never matters), wrap on periodic axes."""
-    for a in range(grid.ndim):
-        n = p.shape[a]
-        if grid.periodic[a]:
-            lo, hi = _wrap(p, a)
-        else:
-            ghosts = []
-            for where, inner in ((0, 0), (1, n - 1)):
-                edge = take(p, a, inner, inner + 1)
-                ghosts.append(jnp.zeros_like(edge) if bcs[a][where].kind == "open" else edge)
-            lo, hi = ghosts
-        p = _pad_axis(p, a, lo, hi)
-    return p
+    return _pad(p, grid, lambda a, where: (0.0, 0.0) if bcs[a][where].kind == "open" else _COPY)
 
 
 def pad_face(ua: jnp.ndarray, axis: int, grid: Grid, bcs: Boundaries):
@@ -204,27 +190,18 @@ def pad_face(ua: jnp.ndarray, axis: int, grid: Grid, bcs: Boundaries):
     (``ghost = 2 u_wall - u``, the wall half a cell away), a slip wall or an open side copies, an
     inflow has zero tangential velocity.
     """
-    for b in range(grid.ndim):
-        n = ua.shape[b]
-        if grid.periodic[b]:
-            lo, hi = _wrap(ua, b)
-        elif b == axis:
-            lo, hi = take(ua, b, 0, 1), take(ua, b, n - 1, n)
-        else:
-            ghosts = []
-            for where, inner in ((0, 0), (1, n - 1)):
-                side = bcs[b][where]
-                edge = take(ua, b, inner, inner + 1)
-                if side.kind == "wall" and not side.slip:
-                    uw = wall_velocity(side, grid.ndim)[axis]
-                    ghosts.append(2.0 * uw - edge)
-                elif side.kind == "inflow":
-                    ghosts.append(-edge)
-                else:
-                    ghosts.append(edge)
-            lo, hi = ghosts
-        ua = _pad_axis(ua, b, lo, hi)
-    return ua
+
+    def ghost(b, where):
+        side = bcs[b][where]
+        if b == axis:
+            return _COPY
+        if side.kind == "wall" and not side.slip:
+            return (-1.0, 2.0 * wall_velocity(side, grid.ndim)[axis])
+        if side.kind == "inflow":
+            return (-1.0, 0.0)
+        return _COPY
+
+    return _pad(ua, grid, ghost)
 
 
 def boundary_face_mask(grid: Grid, bcs: Boundaries, axis: int, dtype) -> jnp.ndarray:

@@ -267,6 +267,114 @@ ad.deflinear2(_weighted_slices_p, _weighted_slices_transpose)
 batching.primitive_batchers[_weighted_slices_p] = _weighted_slices_batch
 
 
+def pad_ghosts(x: jnp.ndarray, rules, gather: bool = True) -> jnp.ndarray:
+    """One ghost layer on both ends of each of the last ``len(rules)`` axes of ``x``.
+
+    ``rules[a]`` is ``(periodic, (s_lo, c_lo), (s_hi, c_hi))``: a periodic axis wraps; otherwise
+    the ghost beyond each end is ``s * edge + c``, with ``edge`` the nearest layer, ``c`` in the
+    units of ``x`` and ``s`` dimensionless. Edges and corners come out as padding the axes one after
+    another, in order, gives them.
+
+    In 3D (with ``gather``) the copy is one gather with constant indices from a buffer of its own:
+    one concatenation per axis copies the array once per axis, and in a profile of a 64^3 smoke
+    step those copies took about a third of the kernel time. In 2D the concatenations were faster,
+    and ``gather=False`` keeps them in 3D too, for values a rollout's loop should hoist (the
+    buffer is a loop XLA does not hoist). A primitive of its own, so that reverse mode transposes
+    the concatenations (slices and adds) whichever way the value was computed, never a scatter.
+    """
+    d = len(rules)
+    per = tuple(bool(r[0]) for r in rules)
+    scale = tuple((1.0, 1.0) if r[0] else (float(r[1][0]), float(r[2][0])) for r in rules)
+    y = _pad_ghosts_p.bind(x, periodic=per, scale=scale, gather=bool(gather))
+    inner = x.shape[x.ndim - d :]
+    total = None
+    for a, r in enumerate(rules):
+        if per[a] or (r[1][1] == 0.0 and r[2][1] == 0.0):
+            continue
+        # sum_a c_a(i_a) prod_{b > a} s_b(i_b): padding axis a adds c_a, later axes scale it
+        term = np.zeros(inner[a] + 2, np.float64)
+        term[0], term[-1] = r[1][1], r[2][1]
+        term = jnp.asarray(term.reshape([-1 if b == a else 1 for b in range(d)]), x.dtype)
+        for b in range(a + 1, d):
+            sb = _ghost_scale(inner[b], scale[b])
+            if sb is not None:
+                term = term * jnp.asarray(sb.reshape([-1 if c == b else 1 for c in range(d)]), x.dtype)
+        total = term if total is None else total + term
+    return y if total is None else y + total
+
+
+def _ghost_scale(n, scale):
+    if scale == (1.0, 1.0):
+        return None
+    s = np.ones(n + 2, np.float64)
+    s[0], s[-1] = scale
+    return s
+
+
+def _pad_ghosts_chain(x, periodic, scale):
+    """The linear part of the padding as one concatenation per axis."""
+    lead = x.ndim - len(periodic)
+
+    def scaled(edge, s):
+        return edge if s == 1.0 else jnp.zeros_like(edge) if s == 0.0 else s * edge
+
+    for a, per in enumerate(periodic):
+        ax, n = lead + a, x.shape[lead + a]
+        lo, hi = (
+            (take(x, ax, n - 1, n), take(x, ax, 0, 1)) if per else (take(x, ax, 0, 1), take(x, ax, n - 1, n))
+        )
+        x = jnp.concatenate([scaled(lo, scale[a][0]), x, scaled(hi, scale[a][1])], axis=ax)
+    return x
+
+
+def _pad_ghosts_impl(x, *, periodic, scale, gather):
+    d = len(periodic)
+    if d < 3 or not gather:
+        # in 2D the concatenations were faster than the gather (measured at 128^2 and 256^2)
+        return _pad_ghosts_chain(x, periodic, scale)
+    lead = x.ndim - d
+    inner = x.shape[lead:]
+    index = []
+    for per, n in zip(periodic, inner):
+        i = np.arange(-1, n + 1)
+        index.append(np.mod(i, n) if per else np.clip(i, 0, n - 1))
+    flat = np.ravel_multi_index(np.meshgrid(*index, indexing="ij"), inner).astype(np.int32)
+    # a gather from a fused producer runs element by element (measured at 64^3: 1 ms against 0.3)
+    x = materialise(x)
+    y = jnp.take(x.reshape(x.shape[:lead] + (-1,)), jnp.asarray(flat.ravel()), axis=lead, mode="clip")
+    y = y.reshape(x.shape[:lead] + flat.shape)
+    for a, (n, sc) in enumerate(zip(inner, scale)):
+        s = _ghost_scale(n, sc)
+        if s is not None:
+            y = y * jnp.asarray(s.reshape([-1 if b == a else 1 for b in range(d)]), x.dtype)
+    return y
+
+
+def _pad_ghosts_abstract(x, *, periodic, scale, gather):
+    d = len(periodic)
+    return jax.core.ShapedArray(x.shape[: x.ndim - d] + tuple(n + 2 for n in x.shape[x.ndim - d :]), x.dtype)
+
+
+def _pad_ghosts_transpose(ct, x, *, periodic, scale, gather):
+    # JAX's own transpose of the concatenations: a fold of the ghosts onto the edges written with
+    # one-hot masks made the 2D gradient slower (measured at 128^2)
+    aval = jax.ShapeDtypeStruct(x.aval.shape, x.aval.dtype)
+    return list(jax.linear_transpose(lambda v: _pad_ghosts_chain(v, periodic, scale), aval)(ct))
+
+
+def _pad_ghosts_batch(args, dims, **params):
+    (x,), (b,) = args, dims
+    return _pad_ghosts_p.bind(jnp.moveaxis(x, b, 0), **params), 0
+
+
+_pad_ghosts_p = jax.extend.core.Primitive("jaxerode_pad_ghosts")
+_pad_ghosts_p.def_impl(_pad_ghosts_impl)
+_pad_ghosts_p.def_abstract_eval(_pad_ghosts_abstract)
+mlir.register_lowering(_pad_ghosts_p, mlir.lower_fun(_pad_ghosts_impl, multiple_results=False))
+ad.deflinear2(_pad_ghosts_p, _pad_ghosts_transpose)
+batching.primitive_batchers[_pad_ghosts_p] = _pad_ghosts_batch
+
+
 def faces_to_cells(ua: jnp.ndarray, axis: int, periodic: bool) -> jnp.ndarray:
     """Average a face field onto cell centres along its own axis."""
     if periodic:

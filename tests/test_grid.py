@@ -13,7 +13,7 @@ import jaxerode as je
 from jaxerode.boundary import fix_normal_velocity, pad_cells, pad_face
 from jaxerode.fluid.advect import velocity_on_layout
 from jaxerode.fluid.pressure import fluid_fractions, project
-from jaxerode.grid import divergence, laplacian, materialise, sample, sample_displaced, weighted_slices
+from jaxerode.grid import divergence, laplacian, materialise, pad_ghosts, sample, sample_displaced, weighted_slices
 
 
 @pytest.mark.parametrize("periodic", [False, True])
@@ -106,6 +106,56 @@ def test_weighted_slices_and_its_transpose_equal_plain_slicing():
     np.testing.assert_allclose(hess(prim), hess(plain), rtol=1e-12, atol=1e-13)
     with pytest.raises(ValueError, match=r"start \(2, 0, 0\)"):
         weighted_slices(x, [(2, 0, 0)], (1.0,), shape)
+
+
+def _pad_axis_by_axis(x, rules, linear=False):
+    """numpy reference: one ghost layer per axis, the axes one after another."""
+    lead = x.ndim - len(rules)
+    for a, (periodic, (s_lo, c_lo), (s_hi, c_hi)) in enumerate(rules):
+        ax = lead + a
+        first, last = np.take(x, [0], axis=ax), np.take(x, [-1], axis=ax)
+        if periodic:
+            lo, hi = last, first
+        else:
+            lo = s_lo * first + (0.0 if linear else c_lo)
+            hi = s_hi * last + (0.0 if linear else c_hi)
+        x = np.concatenate([lo, x, hi], axis=ax)
+    return x
+
+
+@pytest.mark.parametrize(
+    "rules",
+    [
+        ((False, (-1.0, 0.6), (1.0, 0.0)), (True, (1.0, 0.0), (1.0, 0.0))),
+        ((False, (-1.0, 0.6), (0.0, 0.0)), (False, (1.0, 0.0), (-1.0, -0.4)), (True, (1.0, 0.0), (1.0, 0.0))),
+        ((False, (1.0, 0.0), (1.0, 0.0)), (False, (-1.0, 1.4), (-1.0, 0.0)), (False, (0.0, 0.0), (-1.0, 0.2))),
+    ],
+    ids=["2d", "3d-periodic", "3d"],
+)
+def test_pad_ghosts_equals_padding_axis_by_axis(rules):
+    """``grid.pad_ghosts`` (one gather in 3D, concatenations otherwise; a primitive with its own
+    transpose and batching rule) against numpy padding one axis after another: values with both
+    paths, tangents, the transpose by the dot-product test (<L t, c> = <t, L^T c>), batched too,
+    and with a leading axis."""
+    d = len(rules)
+    key = jax.random.split(jax.random.PRNGKey(3), 4)
+    shape = (2, 5, 4, 3)[-d - 1 :]
+    x = jax.random.normal(key[0], shape, jnp.float64)
+    t = jax.random.normal(key[1], shape, jnp.float64)
+    want = np.stack([_pad_axis_by_axis(np.asarray(m), rules) for m in x])
+    for gather in (True, False):
+        f = jax.jit(jax.vmap(lambda v, g=gather: pad_ghosts(v, rules, g)))
+        np.testing.assert_allclose(f(x), want, rtol=1e-15, atol=1e-15)
+        # a leading axis the rules leave alone
+        np.testing.assert_allclose(jax.jit(lambda v, g=gather: pad_ghosts(v, rules, g))(x), want, rtol=1e-15)
+        value, tangent = jax.jvp(lambda v, g=gather: pad_ghosts(v, rules, g), (x[0],), (t[0],))
+        np.testing.assert_allclose(value, want[0], rtol=1e-15)
+        np.testing.assert_allclose(tangent, _pad_axis_by_axis(np.asarray(t[0]), rules, linear=True), rtol=1e-15)
+        ct = jax.random.normal(key[2], (3, *want.shape[1:]), jnp.float64)
+        back = jax.vmap(lambda c, g=gather: jax.vjp(lambda v: pad_ghosts(v, rules, g), x[0])[1](c)[0])(ct)
+        lin = _pad_axis_by_axis(np.asarray(t[0]), rules, linear=True)
+        for c, b in zip(np.asarray(ct), np.asarray(back)):
+            np.testing.assert_allclose(np.sum(lin * c), np.sum(np.asarray(t[0]) * b), rtol=1e-13)
 
 
 def test_materialise_is_the_identity_in_value_and_derivative():

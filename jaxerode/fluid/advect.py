@@ -22,7 +22,16 @@ from collections.abc import Callable
 import jax.numpy as jnp
 
 from ..boundary import Boundaries, pad_cells, pad_face
-from ..grid import Grid, divergence, faces_to_cells, sample, sample_displaced, take, weighted_slices
+from ..grid import (
+    Grid,
+    divergence,
+    faces_to_cells,
+    pad_ghosts,
+    sample,
+    sample_displaced,
+    take,
+    weighted_slices,
+)
 
 SCHEMES = ("semi_lagrangian", "maccormack", "maccormack_unclamped")
 
@@ -64,16 +73,9 @@ def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
 
 
 def _pad_plain(x, grid: Grid):
-    """Ghosts for a trace velocity: wrap on periodic axes, copy the edge elsewhere (concatenation:
-    its transpose is several times cheaper than that of ``jnp.pad``'s edge mode)."""
-    for a in range(grid.ndim):
-        n = x.shape[a]
-        if grid.periodic[a]:
-            lo, hi = take(x, a, n - 1, n), take(x, a, 0, 1)
-        else:
-            lo, hi = take(x, a, 0, 1), take(x, a, n - 1, n)
-        x = jnp.concatenate([lo, x, hi], axis=a)
-    return x
+    """Ghosts for a trace velocity: wrap on periodic axes, copy the edge elsewhere."""
+    copy = (1.0, 0.0)
+    return pad_ghosts(x, tuple((grid.periodic[a], copy, copy) for a in range(grid.ndim)))
 
 
 def trace_displacement(vel, grid: Grid, dt):
