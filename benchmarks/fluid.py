@@ -227,7 +227,8 @@ def run_jaxerode_smoke(spec, args) -> dict:
         compile_s[key] = time.perf_counter() - t0
         for _ in range(max(1, -(-args.warmup // k)) - 1):
             state = jax.block_until_ready(run(state, params))
-        runs[key], states[key] = functools.partial(run, p=params), state
+        # positional like the calls above: a keyword argument would be a new signature and compile again
+        runs[key], states[key] = (lambda s, run=run, p=params: run(s, p)), state
     warm_chunks = max(1, -(-args.warmup // k))
     times = {key: [] for key in versions}
     for i in range(max(1, -(-args.steps // k))):
@@ -644,8 +645,8 @@ def main(argv=None) -> int:
     if args.steps < 1 or args.chunk < 1 or args.warmup < 0 or args.repeats < 1:
         p.error("--steps, --chunk and --repeats must be >= 1 and --warmup >= 0")
 
-    if args.against:
-        load_against(os.path.abspath(args.against))  # a bad path fails here, before any case runs
+    if args.against and not os.path.isfile(os.path.join(args.against, "jaxerode", "__init__.py")):
+        p.error(f"--against: no jaxerode package in {args.against}")  # before any case runs
     if args.list:
         for name, spec in CASES.items():
             print(name, json.dumps(spec))

@@ -275,9 +275,9 @@ def pad_ghosts(x: jnp.ndarray, rules, gather: bool = True) -> jnp.ndarray:
     units of ``x`` and ``s`` dimensionless. Edges and corners come out as padding the axes one after
     another, in order, gives them.
 
-    In 3D (with ``gather``) the copy is one gather with constant indices from a buffer of its own:
-    one concatenation per axis copies the array once per axis, and in a profile of a 64^3 smoke
-    step those copies took about a third of the kernel time. In 2D the concatenations were faster,
+    In 3D on the CPU (with ``gather``) the copy is one gather from a buffer of its own: one
+    concatenation per axis copies the array once per axis, and in a profile of a 64^3 smoke step
+    those copies took 28% of the kernel time. In 2D the concatenations were faster,
     and ``gather=False`` keeps them in 3D too, for values a rollout's loop should hoist (the
     buffer is a loop XLA does not hoist). A primitive of its own, so that reverse mode transposes
     the concatenations (slices and adds) whichever way the value was computed, never a scatter.
@@ -329,24 +329,33 @@ def _pad_ghosts_chain(x, periodic, scale):
 
 def _pad_ghosts_impl(x, *, periodic, scale, gather):
     d = len(periodic)
-    if d < 3 or not gather:
-        # in 2D the concatenations were faster than the gather (measured at 128^2 and 256^2)
+    if d < 3 or not gather or jax.default_backend() != "cpu":
+        # in 2D the concatenations were faster than the gather (measured at 128^2 and 256^2);
+        # other backends were not measured
         return _pad_ghosts_chain(x, periodic, scale)
     lead = x.ndim - d
     inner = x.shape[lead:]
-    index = []
-    for per, n in zip(periodic, inner):
-        i = np.arange(-1, n + 1)
-        index.append(np.mod(i, n) if per else np.clip(i, 0, n - 1))
-    flat = np.ravel_multi_index(np.meshgrid(*index, indexing="ij"), inner).astype(np.int32)
-    # a gather from a fused producer runs element by element (measured at 64^3: 1 ms against 0.3)
+    shape = tuple(n + 2 for n in inner)
+    # flat source indices, computed in the program: as a constant they took 4 bytes a cell per call
+    flat, stride = 0, 1
+    for a in reversed(range(d)):
+        n = inner[a]
+        i = jax.lax.broadcasted_iota(jnp.int32, shape, a) - 1
+        i = jnp.where(i < 0, n - 1, jnp.where(i >= n, 0, i)) if periodic[a] else jnp.clip(i, 0, n - 1)
+        flat, stride = flat + stride * i, stride * n
+    # a gather from a fused producer runs element by element (0.7 to 1.5 ms a gather at 64^3,
+    # against about 0.2 from a buffer)
     x = materialise(x)
-    y = jnp.take(x.reshape(x.shape[:lead] + (-1,)), jnp.asarray(flat.ravel()), axis=lead, mode="clip")
-    y = y.reshape(x.shape[:lead] + flat.shape)
+    y = jnp.take(x.reshape(x.shape[:lead] + (-1,)), flat.reshape(-1), axis=lead, mode="clip")
+    y = y.reshape(x.shape[:lead] + shape)
     for a, (n, sc) in enumerate(zip(inner, scale)):
         s = _ghost_scale(n, sc)
-        if s is not None:
-            y = y * jnp.asarray(s.reshape([-1 if b == a else 1 for b in range(d)]), x.dtype)
+        if s is None:
+            continue
+        bshape = [-1 if b == a else 1 for b in range(d)]
+        y = y * jnp.asarray(s.reshape(bshape), x.dtype)
+        if 0.0 in sc:  # a zero ghost is 0 even beside a NaN or an infinity, as in the chain
+            y = jnp.where(jnp.asarray((s == 0.0).reshape(bshape)), jnp.zeros((), x.dtype), y)
     return y
 
 

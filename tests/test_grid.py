@@ -13,7 +13,15 @@ import jaxerode as je
 from jaxerode.boundary import fix_normal_velocity, pad_cells, pad_face
 from jaxerode.fluid.advect import velocity_on_layout
 from jaxerode.fluid.pressure import fluid_fractions, project
-from jaxerode.grid import divergence, laplacian, materialise, pad_ghosts, sample, sample_displaced, weighted_slices
+from jaxerode.grid import (
+    divergence,
+    laplacian,
+    materialise,
+    pad_ghosts,
+    sample,
+    sample_displaced,
+    weighted_slices,
+)
 
 
 @pytest.mark.parametrize("periodic", [False, True])
@@ -124,38 +132,59 @@ def _pad_axis_by_axis(x, rules, linear=False):
 
 
 @pytest.mark.parametrize(
-    "rules",
+    "rules, shape",
     [
-        ((False, (-1.0, 0.6), (1.0, 0.0)), (True, (1.0, 0.0), (1.0, 0.0))),
-        ((False, (-1.0, 0.6), (0.0, 0.0)), (False, (1.0, 0.0), (-1.0, -0.4)), (True, (1.0, 0.0), (1.0, 0.0))),
-        ((False, (1.0, 0.0), (1.0, 0.0)), (False, (-1.0, 1.4), (-1.0, 0.0)), (False, (0.0, 0.0), (-1.0, 0.2))),
+        (((False, (-1.0, 0.6), (1.0, 0.0)), (True, (1.0, 0.0), (1.0, 0.0))), (2, 5, 4)),
+        (
+            (
+                (False, (-1.0, 0.6), (0.0, 0.0)),
+                (False, (1.0, 0.0), (-1.0, -0.4)),
+                (True, (1.0, 0.0), (1.0, 0.0)),
+            ),
+            (2, 5, 4, 3),
+        ),
+        (
+            (
+                (False, (1.0, 0.0), (1.0, 0.0)),
+                (False, (-1.0, 1.4), (-1.0, 0.0)),
+                (False, (0.0, 0.0), (-1.0, 0.2)),
+            ),
+            (2, 4, 1, 3),
+        ),
     ],
-    ids=["2d", "3d-periodic", "3d"],
+    ids=["2d", "3d-periodic", "3d-size-1-axis"],
 )
-def test_pad_ghosts_equals_padding_axis_by_axis(rules):
+def test_pad_ghosts_equals_padding_axis_by_axis(rules, shape):
     """``grid.pad_ghosts`` (one gather in 3D, concatenations otherwise; a primitive with its own
     transpose and batching rule) against numpy padding one axis after another: values with both
-    paths, tangents, the transpose by the dot-product test (<L t, c> = <t, L^T c>), batched too,
-    and with a leading axis."""
-    d = len(rules)
+    paths in float64 and float32, tangents, the transpose by the dot-product test
+    (<L t, c> = <t, L^T c>), batched on the first and on an inner axis, and a ghost of scale 0
+    beside a NaN keeps only its constants."""
     key = jax.random.split(jax.random.PRNGKey(3), 4)
-    shape = (2, 5, 4, 3)[-d - 1 :]
     x = jax.random.normal(key[0], shape, jnp.float64)
     t = jax.random.normal(key[1], shape, jnp.float64)
     want = np.stack([_pad_axis_by_axis(np.asarray(m), rules) for m in x])
     for gather in (True, False):
-        f = jax.jit(jax.vmap(lambda v, g=gather: pad_ghosts(v, rules, g)))
-        np.testing.assert_allclose(f(x), want, rtol=1e-15, atol=1e-15)
-        # a leading axis the rules leave alone
-        np.testing.assert_allclose(jax.jit(lambda v, g=gather: pad_ghosts(v, rules, g))(x), want, rtol=1e-15)
-        value, tangent = jax.jvp(lambda v, g=gather: pad_ghosts(v, rules, g), (x[0],), (t[0],))
+        pad = lambda v, g=gather: pad_ghosts(v, rules, g)
+        np.testing.assert_allclose(jax.jit(jax.vmap(pad))(x), want, rtol=1e-15, atol=1e-15)
+        # a leading axis the rules leave alone, and a batch on an inner axis
+        np.testing.assert_allclose(jax.jit(pad)(x), want, rtol=1e-15)
+        inner = jax.vmap(pad, in_axes=1, out_axes=1)(jnp.stack([x, 2 * x], axis=1))
+        np.testing.assert_allclose(inner[:, 1], pad(2 * x), rtol=1e-15)
+        np.testing.assert_allclose(jax.jit(pad)(x.astype(jnp.float32)), want, rtol=2e-7, atol=2e-7)
+        value, tangent = jax.jvp(pad, (x[0],), (t[0],))
         np.testing.assert_allclose(value, want[0], rtol=1e-15)
-        np.testing.assert_allclose(tangent, _pad_axis_by_axis(np.asarray(t[0]), rules, linear=True), rtol=1e-15)
-        ct = jax.random.normal(key[2], (3, *want.shape[1:]), jnp.float64)
-        back = jax.vmap(lambda c, g=gather: jax.vjp(lambda v: pad_ghosts(v, rules, g), x[0])[1](c)[0])(ct)
         lin = _pad_axis_by_axis(np.asarray(t[0]), rules, linear=True)
+        np.testing.assert_allclose(tangent, lin, rtol=1e-15)
+        ct = jax.random.normal(key[2], (3, *want.shape[1:]), jnp.float64)
+        back = jax.vmap(lambda c, pad=pad: jax.vjp(pad, x[0])[1](c)[0])(ct)
         for c, b in zip(np.asarray(ct), np.asarray(back)):
             np.testing.assert_allclose(np.sum(lin * c), np.sum(np.asarray(t[0]) * b), rtol=1e-13)
+        nan = jax.jit(pad)(jnp.full(shape[1:], jnp.nan))
+        zero_ends = _pad_axis_by_axis(np.ones(shape[1:]), rules, linear=True) == 0
+        assert zero_ends.any() == any(0.0 in (r[1][0], r[2][0]) for r in rules if not r[0])
+        constant = _pad_axis_by_axis(np.zeros(shape[1:]), rules)  # what is left of a ghost of scale 0
+        np.testing.assert_allclose(np.asarray(nan)[zero_ends], constant[zero_ends], rtol=1e-15)
 
 
 def test_materialise_is_the_identity_in_value_and_derivative():
