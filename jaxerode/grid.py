@@ -336,17 +336,17 @@ def _pad_ghosts_impl(x, *, periodic, scale, gather):
     lead = x.ndim - d
     inner = x.shape[lead:]
     shape = tuple(n + 2 for n in inner)
-    # flat source indices, computed in the program: as a constant they took 4 bytes a cell per call
-    flat, stride = 0, 1
-    for a in reversed(range(d)):
-        n = inner[a]
-        i = jax.lax.broadcasted_iota(jnp.int32, shape, a) - 1
-        i = jnp.where(i < 0, n - 1, jnp.where(i >= n, 0, i)) if periodic[a] else jnp.clip(i, 0, n - 1)
-        flat, stride = flat + stride * i, stride * n
+    index = []
+    for per, n in zip(periodic, inner):
+        i = np.arange(-1, n + 1)
+        index.append(np.mod(i, n) if per else np.clip(i, 0, n - 1))
+    # Constant indices (XLA keeps one copy per padded shape); computed from iotas in the program
+    # instead, they were fused into the gathers and made the 3D steps slower again.
+    flat = np.ravel_multi_index(np.meshgrid(*index, indexing="ij"), inner).astype(np.int32).ravel()
     # a gather from a fused producer runs element by element (0.7 to 1.5 ms a gather at 64^3,
     # against about 0.2 from a buffer)
     x = materialise(x)
-    y = jnp.take(x.reshape(x.shape[:lead] + (-1,)), flat.reshape(-1), axis=lead, mode="clip")
+    y = jnp.take(x.reshape(x.shape[:lead] + (-1,)), jnp.asarray(flat), axis=lead, mode="clip")
     y = y.reshape(x.shape[:lead] + shape)
     for a, (n, sc) in enumerate(zip(inner, scale)):
         s = _ghost_scale(n, sc)
