@@ -254,17 +254,26 @@ def _weighted_slices_transpose(ct, x, *, starts, coeffs, shape):
     return [_weighted_slices_p.bind(ct_p, starts=back, coeffs=coeffs, shape=full)]
 
 
-def _weighted_slices_batch(args, dims, **params):
-    (x,), (b,) = args, dims
-    return _weighted_slices_p.bind(jnp.moveaxis(x, b, 0), **params), 0
+def _linear_primitive(name, impl, abstract, transpose):
+    """A primitive linear in its one array argument that acts on its trailing axes: lowered
+    through ``impl``'s ``jnp`` code, transposed by ``transpose``, batched on a leading axis."""
+    prim = jax.extend.core.Primitive(name)
+
+    def batch(args, dims, **params):
+        (x,), (b,) = args, dims
+        return prim.bind(jnp.moveaxis(x, b, 0), **params), 0
+
+    prim.def_impl(impl)
+    prim.def_abstract_eval(abstract)
+    mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
+    ad.deflinear2(prim, transpose)
+    batching.primitive_batchers[prim] = batch
+    return prim
 
 
-_weighted_slices_p = jax.extend.core.Primitive("jaxerode_weighted_slices")
-_weighted_slices_p.def_impl(_weighted_slices_impl)
-_weighted_slices_p.def_abstract_eval(_weighted_slices_abstract)
-mlir.register_lowering(_weighted_slices_p, mlir.lower_fun(_weighted_slices_impl, multiple_results=False))
-ad.deflinear2(_weighted_slices_p, _weighted_slices_transpose)
-batching.primitive_batchers[_weighted_slices_p] = _weighted_slices_batch
+_weighted_slices_p = _linear_primitive(
+    "jaxerode_weighted_slices", _weighted_slices_impl, _weighted_slices_abstract, _weighted_slices_transpose
+)
 
 
 def pad_ghosts(x: jnp.ndarray, rules, gather: bool = True) -> jnp.ndarray:
@@ -371,17 +380,9 @@ def _pad_ghosts_transpose(ct, x, *, periodic, scale, gather):
     return list(jax.linear_transpose(lambda v: _pad_ghosts_chain(v, periodic, scale), aval)(ct))
 
 
-def _pad_ghosts_batch(args, dims, **params):
-    (x,), (b,) = args, dims
-    return _pad_ghosts_p.bind(jnp.moveaxis(x, b, 0), **params), 0
-
-
-_pad_ghosts_p = jax.extend.core.Primitive("jaxerode_pad_ghosts")
-_pad_ghosts_p.def_impl(_pad_ghosts_impl)
-_pad_ghosts_p.def_abstract_eval(_pad_ghosts_abstract)
-mlir.register_lowering(_pad_ghosts_p, mlir.lower_fun(_pad_ghosts_impl, multiple_results=False))
-ad.deflinear2(_pad_ghosts_p, _pad_ghosts_transpose)
-batching.primitive_batchers[_pad_ghosts_p] = _pad_ghosts_batch
+_pad_ghosts_p = _linear_primitive(
+    "jaxerode_pad_ghosts", _pad_ghosts_impl, _pad_ghosts_abstract, _pad_ghosts_transpose
+)
 
 
 def faces_to_cells(ua: jnp.ndarray, axis: int, periodic: bool) -> jnp.ndarray:
