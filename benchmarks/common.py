@@ -9,6 +9,7 @@ import platform
 import resource
 import subprocess
 import sys
+import time
 
 
 def log(*args) -> None:
@@ -105,3 +106,27 @@ def load_against(path: str):
     shutil.copytree(src, pathlib.Path(root, "jaxerode_against"))
     sys.path.insert(0, root)
     return importlib.import_module("jaxerode_against"), code_version(path)
+
+
+def interleaved(calls: dict, rounds: int, per_call: int = 1) -> dict:
+    """Milliseconds per call (divided by ``per_call``) of each zero-argument function in ``calls``
+    (each ends with ``jax.block_until_ready``), ``rounds`` times, the functions taking turns and
+    their order reversed every other round, so that each sees the same machine."""
+    times = {k: [] for k in calls}
+    for i in range(rounds):
+        for k in list(calls) if i % 2 == 0 else list(calls)[::-1]:
+            t0 = time.perf_counter()
+            calls[k]()
+            times[k].append((time.perf_counter() - t0) * 1e3 / per_call)
+    return times
+
+
+def spread(times: list, prefix: str = "") -> dict:
+    """``ms_per_step`` (the median of ``times``, ms) and its ``_min`` and ``_max``, keys prefixed."""
+    import statistics
+
+    return {
+        f"{prefix}ms_per_step": round(statistics.median(times), 3),
+        f"{prefix}ms_per_step_min": round(min(times), 3),
+        f"{prefix}ms_per_step_max": round(max(times), 3),
+    }

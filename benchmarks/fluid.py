@@ -88,7 +88,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import emit, load_against, load_avg, log, machine, peak_rss_mb  # noqa: E402
+from common import emit, interleaved, load_against, load_avg, log, machine, peak_rss_mb, spread  # noqa: E402
 
 RESULT_TAG = "@@fluid-bench-result "
 
@@ -230,18 +230,16 @@ def run_jaxerode_smoke(spec, args) -> dict:
         # positional like the calls above: a keyword argument would be a new signature and compile again
         runs[key], states[key] = (lambda s, run=run, p=params: run(s, p)), state
     warm_chunks = max(1, -(-args.warmup // k))
-    times = {key: [] for key in versions}
-    for i in range(max(1, -(-args.steps // k))):
-        # with --against the versions alternate chunk by chunk, so both see the same machine
-        for key in list(versions)[:: 1 if i % 2 == 0 else -1]:
-            t0 = time.perf_counter()
-            states[key] = jax.block_until_ready(runs[key](states[key]))
-            times[key].append((time.perf_counter() - t0) * 1e3 / k)
+
+    def advance(key):
+        states[key] = jax.block_until_ready(runs[key](states[key]))
+
+    # with --against the versions alternate chunk by chunk, so both see the same machine
+    calls = {key: functools.partial(advance, key) for key in versions}
+    times = interleaved(calls, max(1, -(-args.steps // k)), per_call=k)
     state = states["this"]
     out = {
-        "ms_per_step": round(statistics.median(times["this"]), 3),
-        "ms_per_step_min": round(min(times["this"]), 3),
-        "ms_per_step_max": round(max(times["this"]), 3),
+        **spread(times["this"]),
         "timed_steps": len(times["this"]) * k,
         "warmup_steps": warm_chunks * k,
         "chunk_steps": k,
@@ -254,9 +252,7 @@ def run_jaxerode_smoke(spec, args) -> dict:
         out.update(
             {
                 "against_code": against_code,
-                "against_ms_per_step": round(statistics.median(times["against"]), 3),
-                "against_ms_per_step_min": round(min(times["against"]), 3),
-                "against_ms_per_step_max": round(max(times["against"]), 3),
+                **spread(times["against"], "against_"),
                 "against_first_call_s": round(compile_s["against"], 2),
                 "against_pressure_iterations": int(other.pressure_iterations),
                 "against_over_this": round(statistics.median(times["against"]) / out["ms_per_step"], 3),

@@ -32,6 +32,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import interleaved  # noqa: E402
 
 
 class _Captured(Exception):
@@ -146,8 +147,9 @@ def compare_variants(pargs, args):
         smoothing = kw.pop("smoothing", pcfg.smoothing)
 
         def project(u, q0, kw=kw, smoothing=smoothing):
-            def variant(grid, bcs_, weights, fluid, _smoothing):
-                return original(grid, bcs_, weights, fluid, smoothing, **kw)
+            def variant(grid, bcs_, weights, fluid, _smoothing, **given):
+                # project's own keywords (keep_buffers, fine) pass through; the variant's win
+                return original(grid, bcs_, weights, fluid, smoothing, **{**given, **kw})
 
             multigrid.vcycle_preconditioner = variant
             try:
@@ -157,23 +159,10 @@ def compare_variants(pargs, args):
 
         fns[spec or "default"] = jax.jit(project)
     out = {k: {"pcg_iterations": int(f(u, q0)[2]["num_steps"])} for k, f in fns.items()}
-    for k, v in interleaved(fns, (u, q0), args.rounds).items():
+    calls = {k: (lambda f=f: jax.block_until_ready(f(u, q0))) for k, f in fns.items()}
+    for k, v in interleaved(calls, args.rounds).items():
         out[k]["project_ms"] = round(statistics.median(v), 3)
     return out
-
-
-def interleaved(fns, inputs, rounds, per_call=1):
-    """Milliseconds per call (divided by ``per_call``) of each compiled function on ``inputs``,
-    ``rounds`` times, the functions taking turns and their order reversed every other round."""
-    import jax
-
-    times = {k: [] for k in fns}
-    for i in range(rounds):
-        for k in list(fns) if i % 2 == 0 else list(fns)[::-1]:
-            t0 = time.perf_counter()
-            jax.block_until_ready(fns[k](*inputs))
-            times[k].append((time.perf_counter() - t0) * 1e3 / per_call)
-    return times
 
 
 @functools.cache
@@ -219,7 +208,8 @@ def compare_checkout(pargs, args):
     fns = {"this": looped(pressure), "against": looped(other)}
     results = {k: jax.tree.leaves(jax.block_until_ready(f(u, q0, fractions))) for k, f in fns.items()}
     pairs = [(np.asarray(a), np.asarray(b)) for a, b in zip(results["this"], results["against"])]
-    times = interleaved(fns, (u, q0, fractions), args.rounds, per_call=inner)
+    calls = {k: (lambda f=f: jax.block_until_ready(f(u, q0, fractions))) for k, f in fns.items()}
+    times = interleaved(calls, args.rounds, per_call=inner)
     out = {
         "path": os.path.abspath(args.against),
         "against_code": other_version,

@@ -21,13 +21,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import emit, load_against, load_avg, log, machine
+from common import emit, interleaved, load_against, load_avg, log, machine, spread
 
 
 def _runner(je, name: str, steps: int, warmup: int):
@@ -71,17 +70,10 @@ def main(argv=None) -> int:
             versions["against"] = _runner(other, name, args.steps, args.warmup)
         row.update(versions["this"][1])
         row["setup_s"] = round(time.perf_counter() - t0, 1)
-        times = {k: [] for k in versions}
-        for r in range(args.rounds):
-            for k in list(versions)[:: 1 if r % 2 == 0 else -1]:
-                start = time.perf_counter()
-                versions[k][0]()
-                times[k].append(1e3 * (time.perf_counter() - start) / args.steps)
+        times = interleaved({k: v[0] for k, v in versions.items()}, args.rounds, per_call=args.steps)
         for k, prefix in (("this", ""), ("against", "against_")):
             if k in times:
-                row[prefix + "ms_per_step"] = round(statistics.median(times[k]), 3)
-                row[prefix + "ms_per_step_min"] = round(min(times[k]), 3)
-                row[prefix + "ms_per_step_max"] = round(max(times[k]), 3)
+                row.update(spread(times[k], prefix))
         if other is not None:
             row["against_code"] = other_code
             row["against_over_this"] = round(row["against_ms_per_step"] / row["ms_per_step"], 3)

@@ -149,31 +149,28 @@ def fix_normal_velocity(u: tuple[jnp.ndarray, ...], grid: Grid, bcs: Boundaries)
 _COPY = (1.0, 0.0)  # ghost = edge: (scale, constant)
 
 
-def _pad(x: jnp.ndarray, grid: Grid, ghost, gather: bool = True) -> jnp.ndarray:
+def _pad(x: jnp.ndarray, grid: Grid, ghost) -> jnp.ndarray:
     """Pad every axis of ``x`` at once; ``ghost(axis, where)`` gives that end's ``(scale,
     constant)`` rule, ``ghost = scale * edge + constant``, on a non-periodic axis."""
     rules = tuple(
         (True, _COPY, _COPY) if grid.periodic[a] else (False, ghost(a, 0), ghost(a, 1))
         for a in range(grid.ndim)
     )
-    return pad_ghosts(x, rules, gather)
+    return pad_ghosts(x, rules)
 
 
-def pad_cells(
-    x: jnp.ndarray, grid: Grid, bcs: Boundaries, name: str = "", gather: bool = True
-) -> jnp.ndarray:
+def pad_cells(x: jnp.ndarray, grid: Grid, bcs: Boundaries, name: str = "") -> jnp.ndarray:
     """Add a ghost layer to a cell-centred scalar field named ``name``.
 
     Walls and open sides: zero normal gradient (no flux through a wall). Inflows: the inflow value
     of the field at the boundary face (Dirichlet, second order). Periodic sides: wrap.
-    ``gather``: see ``grid.pad_ghosts`` (False for values a rollout's loop should hoist).
     """
 
     def ghost(a, where):
         side = bcs[a][where]
         return (-1.0, 2.0 * side.value(name)) if side.kind == "inflow" else _COPY
 
-    return _pad(x, grid, ghost, gather)
+    return _pad(x, grid, ghost)
 
 
 def pad_pressure(p: jnp.ndarray, grid: Grid, bcs: Boundaries) -> jnp.ndarray:

@@ -276,7 +276,7 @@ _weighted_slices_p = _linear_primitive(
 )
 
 
-def pad_ghosts(x: jnp.ndarray, rules, gather: bool = True) -> jnp.ndarray:
+def pad_ghosts(x: jnp.ndarray, rules) -> jnp.ndarray:
     """One ghost layer on both ends of each of the last ``len(rules)`` axes of ``x``.
 
     ``rules[a]`` is ``(periodic, (s_lo, c_lo), (s_hi, c_hi))``: a periodic axis wraps; otherwise
@@ -284,17 +284,16 @@ def pad_ghosts(x: jnp.ndarray, rules, gather: bool = True) -> jnp.ndarray:
     units of ``x`` and ``s`` dimensionless. Edges and corners come out as padding the axes one after
     another, in order, gives them.
 
-    In 3D on the CPU (with ``gather``) the copy is one gather from a buffer of its own: one
-    concatenation per axis copies the array once per axis, and in a profile of a 64^3 smoke step
-    those copies took 28% of the kernel time. In 2D the concatenations were faster,
-    and ``gather=False`` keeps them in 3D too, for values a rollout's loop should hoist (the
-    buffer is a loop XLA does not hoist). A primitive of its own, so that reverse mode transposes
-    the concatenations (slices and adds) whichever way the value was computed, never a scatter.
+    In 3D on the CPU the copy is one gather from a buffer of its own: one concatenation per axis
+    copies the array once per axis, and in a profile of a 64^3 smoke step those copies took 28% of
+    the kernel time. In 2D (and on other backends, not measured) the concatenations stay; they
+    were faster in 2D. A primitive of its own, so that reverse mode transposes the concatenations
+    (slices and adds) whichever way the value was computed, never a scatter.
     """
     d = len(rules)
     per = tuple(bool(r[0]) for r in rules)
     scale = tuple((1.0, 1.0) if r[0] else (float(r[1][0]), float(r[2][0])) for r in rules)
-    y = _pad_ghosts_p.bind(x, periodic=per, scale=scale, gather=bool(gather))
+    y = _pad_ghosts_p.bind(x, periodic=per, scale=scale)
     inner = x.shape[x.ndim - d :]
     total = None
     for a, r in enumerate(rules):
@@ -336,9 +335,9 @@ def _pad_ghosts_chain(x, periodic, scale):
     return x
 
 
-def _pad_ghosts_impl(x, *, periodic, scale, gather):
+def _pad_ghosts_impl(x, *, periodic, scale):
     d = len(periodic)
-    if d < 3 or not gather or jax.default_backend() != "cpu":
+    if d < 3 or jax.default_backend() != "cpu":
         # in 2D the concatenations were faster than the gather (measured at 128^2 and 256^2);
         # other backends were not measured
         return _pad_ghosts_chain(x, periodic, scale)
@@ -368,12 +367,12 @@ def _pad_ghosts_impl(x, *, periodic, scale, gather):
     return y
 
 
-def _pad_ghosts_abstract(x, *, periodic, scale, gather):
+def _pad_ghosts_abstract(x, *, periodic, scale):
     d = len(periodic)
     return jax.core.ShapedArray(x.shape[: x.ndim - d] + tuple(n + 2 for n in x.shape[x.ndim - d :]), x.dtype)
 
 
-def _pad_ghosts_transpose(ct, x, *, periodic, scale, gather):
+def _pad_ghosts_transpose(ct, x, *, periodic, scale):
     # JAX's own transpose of the concatenations: a fold of the ghosts onto the edges written with
     # one-hot masks made the 2D gradient slower (measured at 128^2)
     aval = jax.ShapeDtypeStruct(x.aval.shape, x.aval.dtype)

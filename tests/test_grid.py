@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import jaxerode as je
+from jaxerode import grid as grid_module
 from jaxerode.boundary import fix_normal_velocity, pad_cells, pad_face
 from jaxerode.fluid.advect import velocity_on_layout
 from jaxerode.fluid.pressure import fluid_fractions, project
@@ -156,35 +157,38 @@ def _pad_axis_by_axis(x, rules, linear=False):
 )
 def test_pad_ghosts_equals_padding_axis_by_axis(rules, shape):
     """``grid.pad_ghosts`` (one gather in 3D, concatenations otherwise; a primitive with its own
-    transpose and batching rule) against numpy padding one axis after another: values with both
-    paths in float64 and float32, tangents, the transpose by the dot-product test
-    (<L t, c> = <t, L^T c>), batched on the first and on an inner axis, and a ghost of scale 0
-    beside a NaN keeps only its constants."""
+    transpose and batching rule) against numpy padding one axis after another: values in float64
+    and float32, tangents, the transpose by the dot-product test (<L t, c> = <t, L^T c>), batched
+    on the first and on an inner axis, and a ghost of scale 0 beside a NaN keeps only its
+    constants. The concatenations (2D, other backends, the transpose) are checked in 3D too."""
     key = jax.random.split(jax.random.PRNGKey(3), 4)
     x = jax.random.normal(key[0], shape, jnp.float64)
     t = jax.random.normal(key[1], shape, jnp.float64)
     want = np.stack([_pad_axis_by_axis(np.asarray(m), rules) for m in x])
-    for gather in (True, False):
-        pad = lambda v, g=gather: pad_ghosts(v, rules, g)
-        np.testing.assert_allclose(jax.jit(jax.vmap(pad))(x), want, rtol=1e-15, atol=1e-15)
-        # a leading axis the rules leave alone, and a batch on an inner axis
-        np.testing.assert_allclose(jax.jit(pad)(x), want, rtol=1e-15)
-        inner = jax.vmap(pad, in_axes=1, out_axes=1)(jnp.stack([x, 2 * x], axis=1))
-        np.testing.assert_allclose(inner[:, 1], pad(2 * x), rtol=1e-15)
-        np.testing.assert_allclose(jax.jit(pad)(x.astype(jnp.float32)), want, rtol=2e-7, atol=2e-7)
-        value, tangent = jax.jvp(pad, (x[0],), (t[0],))
-        np.testing.assert_allclose(value, want[0], rtol=1e-15)
-        lin = _pad_axis_by_axis(np.asarray(t[0]), rules, linear=True)
-        np.testing.assert_allclose(tangent, lin, rtol=1e-15)
-        ct = jax.random.normal(key[2], (3, *want.shape[1:]), jnp.float64)
-        back = jax.vmap(lambda c, pad=pad: jax.vjp(pad, x[0])[1](c)[0])(ct)
-        for c, b in zip(np.asarray(ct), np.asarray(back)):
-            np.testing.assert_allclose(np.sum(lin * c), np.sum(np.asarray(t[0]) * b), rtol=1e-13)
-        nan = jax.jit(pad)(jnp.full(shape[1:], jnp.nan))
-        zero_ends = _pad_axis_by_axis(np.ones(shape[1:]), rules, linear=True) == 0
-        assert zero_ends.any() == any(0.0 in (r[1][0], r[2][0]) for r in rules if not r[0])
-        constant = _pad_axis_by_axis(np.zeros(shape[1:]), rules)  # what is left of a ghost of scale 0
-        np.testing.assert_allclose(np.asarray(nan)[zero_ends], constant[zero_ends], rtol=1e-15)
+    lin = _pad_axis_by_axis(np.asarray(t[0]), rules, linear=True)
+    periodic = tuple(r[0] for r in rules)
+    scale = tuple((1.0, 1.0) if r[0] else (r[1][0], r[2][0]) for r in rules)
+    chain = jax.jit(lambda v: grid_module._pad_ghosts_chain(v, periodic, scale))(t[0])
+    np.testing.assert_allclose(chain, lin, rtol=1e-15)
+    pad = lambda v: pad_ghosts(v, rules)
+    np.testing.assert_allclose(jax.jit(jax.vmap(pad))(x), want, rtol=1e-15, atol=1e-15)
+    # a leading axis the rules leave alone, and a batch on an inner axis
+    np.testing.assert_allclose(jax.jit(pad)(x), want, rtol=1e-15)
+    inner = jax.vmap(pad, in_axes=1, out_axes=1)(jnp.stack([x, 2 * x], axis=1))
+    np.testing.assert_allclose(inner[:, 1], pad(2 * x), rtol=1e-15)
+    np.testing.assert_allclose(jax.jit(pad)(x.astype(jnp.float32)), want, rtol=2e-7, atol=2e-7)
+    value, tangent = jax.jvp(pad, (x[0],), (t[0],))
+    np.testing.assert_allclose(value, want[0], rtol=1e-15)
+    np.testing.assert_allclose(tangent, lin, rtol=1e-15)
+    ct = jax.random.normal(key[2], (3, *want.shape[1:]), jnp.float64)
+    back = jax.vmap(lambda c: jax.vjp(pad, x[0])[1](c)[0])(ct)
+    for c, b in zip(np.asarray(ct), np.asarray(back)):
+        np.testing.assert_allclose(np.sum(lin * c), np.sum(np.asarray(t[0]) * b), rtol=1e-13)
+    nan = jax.jit(pad)(jnp.full(shape[1:], jnp.nan))
+    zero_ends = _pad_axis_by_axis(np.ones(shape[1:]), rules, linear=True) == 0
+    assert zero_ends.any() == any(0.0 in (r[1][0], r[2][0]) for r in rules if not r[0])
+    constant = _pad_axis_by_axis(np.zeros(shape[1:]), rules)  # what is left of a ghost of scale 0
+    np.testing.assert_allclose(np.asarray(nan)[zero_ends], constant[zero_ends], rtol=1e-15)
 
 
 def test_materialise_is_the_identity_in_value_and_derivative():

@@ -21,12 +21,11 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
-from ..boundary import Boundaries, pad_cells, pad_face
+from ..boundary import Boundaries, closed_box, pad_cells, pad_face
 from ..grid import (
     Grid,
     divergence,
     faces_to_cells,
-    pad_ghosts,
     sample,
     sample_displaced,
     take,
@@ -72,19 +71,14 @@ def velocity_on_layout(u, grid: Grid, bcs: Boundaries, axis: int | None):
     return tuple(out)
 
 
-def _pad_plain(x, grid: Grid):
-    """Ghosts for a trace velocity: wrap on periodic axes, copy the edge elsewhere."""
-    copy = (1.0, 0.0)
-    return pad_ghosts(x, tuple((grid.periodic[a], copy, copy) for a in range(grid.ndim)))
-
-
 def trace_displacement(vel, grid: Grid, dt):
     """Displacement in cells from each sample point to its departure point after ``dt`` (RK2
     midpoint rule), with ``vel`` the velocity on the same layout; each stage is clipped to one cell,
     the most a step within the CFL bound can move."""
     h = grid.spacing
     half = [-0.5 * dt * v / h[a] for a, v in enumerate(vel)]
-    padded = [_pad_plain(v, grid) for v in vel]
+    # ghosts that copy the edge (wrap on periodic axes): a cell field's beside walls
+    padded = [pad_cells(v, grid, closed_box(grid.ndim)) for v in vel]
     return [-dt * sample_displaced(vp, half) / h[a] for a, vp in enumerate(padded)]
 
 

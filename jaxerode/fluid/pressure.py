@@ -79,9 +79,7 @@ def fluid_fractions(grid: Grid, bcs: Boundaries, solid_phi: jnp.ndarray | None, 
         return tuple(jnp.ones(grid.face_shape(a), dtype) for a in range(grid.ndim))
     # The solid's distance continues past the domain's sides with zero gradient whatever the side
     # is: an inflow's scalar values must not pin the distance there (that halved inflow faces).
-    # (gather=False: a still solid's set-up is hoisted out of a rollout's loop, and the gather's
-    # buffer would keep it in)
-    phip = pad_cells(solid_phi, grid, closed_box(grid.ndim), gather=False)
+    phip = pad_cells(solid_phi, grid, closed_box(grid.ndim))
     out = []
     for a in range(grid.ndim):
         phi_f = cells_to_faces(phip, a, grid.periodic[a])
