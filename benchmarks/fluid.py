@@ -66,13 +66,17 @@ compilation included), ``peak_rss_mb`` (the case's own process), ``load_avg_1min
 machine's load when the case started), ``machine``; PhiFlow's values carry a ``peer_`` prefix, and
 ``peer_over_jaxerode`` is the ratio of the two times per step.
 
-``--against CHECKOUT`` (smoke and moving cases; the gradient cases ignore it): that checkout's
+``--against CHECKOUT``: that checkout's
 ``jaxerode`` (copied and imported as ``jaxerode_against``) runs the same case in the same process,
 the two alternating chunk by chunk from the same start, so that both see the same machine (on a
 shared host, runs in separate processes differed by more than the changes measured). The line adds
 ``against_ms_per_step`` (``_min``/``_max``), ``against_first_call_s``,
 ``against_pressure_iterations``, ``against_code``, ``against_over_this`` and
 ``against_u_max_rel_diff`` (how far the two velocities ended apart); ``peak_rss_mb`` then covers both.
+In the gradient cases every forward run and gradient of both versions takes its turn, ``--repeats``
+rounds, and the line adds ``against_forward_ms``, ``against_grad_ms``,
+``against_grad_over_forward``, ``against_first_call_s``, ``against_grad_over_this`` and
+``against_grad_max_rel_diff``.
 """
 
 from __future__ import annotations
@@ -271,74 +275,96 @@ def run_jaxerode_grad(spec, args) -> dict:
     import jax
     import jax.numpy as jnp
 
-    import jaxerode as je
+    import jaxerode
 
-    cfg, params, state = jaxerode_setup(spec)
+    versions = {"this": jaxerode}
+    if args.against:
+        versions["against"], against_code = load_against(os.path.abspath(args.against))
     n = GRAD_STEPS
+    calls, compile_s, grads, mode, warm = {}, {}, {}, None, 0
+    for key, je in versions.items():
+        cfg, params, state = jaxerode_setup(spec, je)
 
-    def forward(p, s, checkpoint="auto"):
-        return je.rollout(s, p, cfg, n, checkpoint=checkpoint)
+        def forward(p, s, checkpoint="auto", je=je, cfg=cfg):
+            return je.rollout(s, p, cfg, n, checkpoint=checkpoint)
 
-    def loss(p, smoke0, s, checkpoint="auto"):
-        s = eqx.tree_at(lambda st: st.scalars, s, {**s.scalars, "smoke": smoke0})
-        return jnp.sum(forward(p, s, checkpoint).scalars["smoke"])
+        def loss(p, smoke0, s, checkpoint="auto", forward=forward):
+            s = eqx.tree_at(lambda st: st.scalars, s, {**s.scalars, "smoke": smoke0})
+            return jnp.sum(forward(p, s, checkpoint).scalars["smoke"])
 
-    mode = je.world.checkpoint_plan(cfg, state, n)[0]
-    fwd = jax.jit(forward)
-    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
-    # The same gradient with each chunk of steps recomputed (checkpoint="chunk"), timed alongside.
-    grad_chunk = jax.jit(jax.grad(functools.partial(loss, checkpoint="chunk"), argnums=(0, 1)))
-    t0 = time.perf_counter()
-    s = jax.block_until_ready(fwd(params, state))
-    fwd_compile = time.perf_counter() - t0
-    for _ in range(max(1, -(-args.warmup // n)) - 1):
-        s = jax.block_until_ready(fwd(params, s))
-    s0 = s  # the spun-up state both are timed from
-    smoke0 = s0.scalars["smoke"]
-    t0 = time.perf_counter()
-    g = jax.block_until_ready(grad(params, smoke0, s0))
-    grad_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    g_chunk = jax.block_until_ready(grad_chunk(params, smoke0, s0))
-    chunk_compile = time.perf_counter() - t0
-    f_times, g_times, c_times = [], [], []
-    for i in range(args.repeats):
+        fns = {"forward": jax.jit(forward), "grad": jax.jit(jax.grad(loss, argnums=(0, 1)))}
+        if key == "this":
+            mode = je.world.checkpoint_plan(cfg, state, n)[0]
+            # the same gradient with each chunk of steps recomputed (checkpoint="chunk"), timed alongside
+            fns["grad_chunk"] = jax.jit(jax.grad(functools.partial(loss, checkpoint="chunk"), argnums=(0, 1)))
         t0 = time.perf_counter()
-        s1 = jax.block_until_ready(fwd(params, s0))
-        f_times.append((time.perf_counter() - t0) * 1e3)
-        # The two gradients in alternating order, so that neither always follows the other.
-        for which in ("default", "chunk") if i % 2 == 0 else ("chunk", "default"):
-            t0 = time.perf_counter()
-            if which == "default":
-                g = jax.block_until_ready(grad(params, smoke0, s0))
-                g_times.append((time.perf_counter() - t0) * 1e3)
-            else:
-                g_chunk = jax.block_until_ready(grad_chunk(params, smoke0, s0))
-                c_times.append((time.perf_counter() - t0) * 1e3)
-    f_ms, g_ms, c_ms = statistics.median(f_times), statistics.median(g_times), statistics.median(c_times)
-    chunk_diff = max(
-        float(jnp.max(jnp.abs(a - b)) / jnp.maximum(jnp.max(jnp.abs(b)), 1e-30))
-        for a, b in zip(jax.tree.leaves(g_chunk), jax.tree.leaves(g))
-    )
-    g_finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves((g, g_chunk)))
+        s = jax.block_until_ready(fns["forward"](params, state))
+        compile_s[(key, "forward")] = time.perf_counter() - t0
+        warm = max(1, -(-args.warmup // n))
+        for _ in range(warm - 1):
+            s = jax.block_until_ready(fns["forward"](params, s))
+        s0 = s  # the spun-up state every call is timed from
+        args_of = {"forward": (params, s0), "grad": (params, s0.scalars["smoke"], s0)}
+        args_of["grad_chunk"] = args_of["grad"]
+        for name, fn in fns.items():
+            if name != "forward":
+                t0 = time.perf_counter()
+                grads[(key, name)] = jax.block_until_ready(fn(*args_of[name]))
+                compile_s[(key, name)] = time.perf_counter() - t0
+            calls[(key, name)] = functools.partial(
+                lambda fn, a: jax.block_until_ready(fn(*a)), fn, args_of[name]
+            )
+        if key == "this":
+            s1 = jax.block_until_ready(fns["forward"](params, s0))
+    # every call takes its turn, the order reversed every other round (with --against both
+    # versions see the same machine)
+    times = interleaved(calls, args.repeats)
+    med = {k: statistics.median(v) for k, v in times.items()}
+
+    def rel_diff(a, b):
+        return max(
+            float(jnp.max(jnp.abs(x - y)) / jnp.maximum(jnp.max(jnp.abs(y)), 1e-30))
+            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
+        )
+
+    g, g_chunk = grads[("this", "grad")], grads[("this", "grad_chunk")]
+    f_ms, g_ms, c_ms = med[("this", "forward")], med[("this", "grad")], med[("this", "grad_chunk")]
     out = {
         "forward_ms": round(f_ms, 2),
         "grad_ms": round(g_ms, 2),
+        "grad_ms_min": round(min(times[("this", "grad")]), 2),
+        "grad_ms_max": round(max(times[("this", "grad")]), 2),
         "grad_over_forward": round(g_ms / f_ms, 3),
         "checkpoint": mode,
         "grad_ms_chunk": round(c_ms, 2),
         "grad_over_forward_chunk": round(c_ms / f_ms, 3),
-        "chunk_max_rel_diff": chunk_diff,
+        "chunk_max_rel_diff": rel_diff(g_chunk, g),
         "ms_per_step": round(f_ms / n, 3),
         "grad_steps": n,
         "repeats": args.repeats,
-        "warmup_steps": max(1, -(-args.warmup // n)) * n,
-        "first_call_s": round(fwd_compile + grad_compile, 2),
-        "first_call_chunk_s": round(chunk_compile, 2),
+        "warmup_steps": warm * n,
+        "first_call_s": round(compile_s[("this", "forward")] + compile_s[("this", "grad")], 2),
+        "first_call_chunk_s": round(compile_s[("this", "grad_chunk")], 2),
         "dtype": str(s1.pressure.dtype),
-        "grad_finite": g_finite,
+        "grad_finite": all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves((g, g_chunk))),
         "d_loss_d_buoyancy": float(g[0].buoyancy_density),
     }
+    if args.against:
+        af, ag = med[("against", "forward")], med[("against", "grad")]
+        out.update(
+            {
+                "against_code": against_code,
+                "against_forward_ms": round(af, 2),
+                "against_grad_ms": round(ag, 2),
+                "against_grad_over_forward": round(ag / af, 3),
+                "against_first_call_s": round(
+                    compile_s[("against", "forward")] + compile_s[("against", "grad")], 2
+                ),
+                "against_grad_over_this": round(ag / g_ms, 3),
+                # the same gradient from the same start: a check that both compute the same thing
+                "against_grad_max_rel_diff": rel_diff(grads[("against", "grad")], g),
+            }
+        )
     out.update(state_health(s1))
     return out
 

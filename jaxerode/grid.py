@@ -271,6 +271,26 @@ def _linear_primitive(name, impl, abstract, transpose):
     return prim
 
 
+_cotangent_buffer_p = _linear_primitive(
+    "jaxerode_cotangent_buffer",
+    lambda x: x,
+    lambda x: jax.core.ShapedArray(x.shape, x.dtype),
+    lambda ct, x: [materialise(ct)],
+)
+
+
+def cotangent_buffer(x: jnp.ndarray) -> jnp.ndarray:
+    """``x`` unchanged, and its tangent too; in reverse mode its cotangent becomes a buffer of its
+    own (``materialise``) before it flows on.
+
+    Where a costly cotangent (the transpose of a 3^d-point interpolation) meets the transposes of
+    slices and ghost layers upstream, XLA on the CPU fuses it into their pads and evaluates it
+    element by element inside the pad's bounds test; from a buffer the pads are plain copies. The
+    value and forward mode compile as without it.
+    """
+    return _cotangent_buffer_p.bind(x)
+
+
 _weighted_slices_p = _linear_primitive(
     "jaxerode_weighted_slices", _weighted_slices_impl, _weighted_slices_abstract, _weighted_slices_transpose
 )
@@ -625,9 +645,12 @@ def _hat_interpolate_jvp(primals, tangents):
     xp, disp = primals
     dxp, ddisp = tangents
     value, slopes = _hat_sums(neighbours(xp), disp, slopes=True)
-    d_out = _hat_weighted_p.bind(dxp, *disp)
+    # The cotangents of the padded input and of the displacements are buffered: fused into the
+    # transposes upstream (pads) they were the costliest kernels of the gradient (measured at 128^2,
+    # benchmarks/README.md).
+    d_out = _hat_weighted_p.bind(cotangent_buffer(dxp), *disp)
     for slope, ds in zip(slopes, ddisp):
-        d_out = d_out + slope * ds
+        d_out = d_out + slope * cotangent_buffer(ds)
     return value, d_out
 
 

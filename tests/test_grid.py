@@ -15,6 +15,7 @@ from jaxerode.boundary import fix_normal_velocity, pad_cells, pad_face
 from jaxerode.fluid.advect import velocity_on_layout
 from jaxerode.fluid.pressure import fluid_fractions, project
 from jaxerode.grid import (
+    cotangent_buffer,
     divergence,
     laplacian,
     materialise,
@@ -213,6 +214,24 @@ def test_materialise_is_the_identity_in_value_and_derivative():
     primal, tangent = jax.jvp(materialise, (x,), (t,))
     np.testing.assert_array_equal(primal, x)
     np.testing.assert_array_equal(tangent, t)
+
+
+def test_cotangent_buffer_is_the_identity_and_buffers_only_the_cotangent():
+    """``grid.cotangent_buffer`` passes values, tangents (also batched, as ``jax.jacfwd`` runs them)
+    and cotangents through unchanged; only reverse mode's compiled program gains the buffer's loop."""
+    x = jnp.linspace(-1.0, 2.0, 24).reshape(4, 6)
+    f = lambda y: jnp.sum(jnp.sin(cotangent_buffer(y * y)))
+    np.testing.assert_array_equal(jax.jit(cotangent_buffer)(x), x)
+    np.testing.assert_allclose(jax.grad(f)(x), 2.0 * x * jnp.cos(x * x), rtol=1e-12)
+    np.testing.assert_allclose(
+        jax.jacfwd(lambda y: cotangent_buffer(y * y))(x[0]), np.diag(2.0 * x[0]), rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        jax.vmap(jax.grad(f))(x[:, None]), (2.0 * x * jnp.cos(x * x))[:, None], rtol=1e-12
+    )
+    assert " while(" not in jax.jit(f).lower(x).compile().as_text()
+    assert " while(" not in jax.jit(lambda y, t: jax.jvp(f, (y,), (t,))).lower(x, x).compile().as_text()
+    assert " while(" in jax.jit(jax.grad(f)).lower(x).compile().as_text()
 
 
 def test_one_solid_takes_its_velocity_everywhere_as_the_nearest_solid_rule_gives():
