@@ -24,6 +24,7 @@ import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 from jax.interpreters import ad, batching, mlir
 
 
@@ -547,13 +548,11 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
     # velocity) into each of the 3^d shifted reads and recomputes it 3^d times (measured: 2.5x to
     # 5x slower at 64^3).
     xp, disp = jax.lax.optimization_barrier((xp, list(disp)))
-    return _checkpointed_sample(xp, disp, with_bounds)
+    sampler = _sample_keeping_slopes if len(disp) < 3 else _sample_recomputed
+    return sampler(xp, disp, with_bounds)
 
 
-@functools.partial(jax.checkpoint, static_argnums=(2,))
-def _checkpointed_sample(xp, disp, with_bounds):
-    # Reverse mode keeps only ``xp`` and ``disp`` and recomputes the 3^d hat weights and the
-    # bounds: kept, they were most of a step's intermediates (1100 floats per cell at 32^3).
+def _sample(xp, disp, with_bounds):
     disp = [jnp.clip(s, -1.0, 1.0) for s in disp]
     out = _hat_interpolate(xp, disp)
     if not with_bounds:
@@ -574,6 +573,18 @@ def _checkpointed_sample(xp, disp, with_bounds):
         lo = jnp.where(inside, jnp.minimum(lo, v), lo)
         hi = jnp.where(inside, jnp.maximum(hi, v), hi)
     return out, lo, hi
+
+
+# Reverse mode keeps only ``xp`` and ``disp`` and recomputes the 3^d hat weights and the bounds:
+# kept, they were most of a step's intermediates (1100 floats per cell at 32^3). In 2D it also keeps
+# the d slopes of the tangent rule (``_hat_interpolate_jvp``): recomputed, they were the costliest
+# kernels left in the gradient at 128^2 (2D gradient through 10 steps 7% faster, 4% more
+# intermediates a step); in 3D their contractions share the value's, and keeping them was slower
+# (measured at 32^3; benchmarks/README.md).
+_sample_recomputed = jax.checkpoint(_sample, static_argnums=(2,))
+_sample_keeping_slopes = jax.checkpoint(
+    _sample, static_argnums=(2,), policy=jax.checkpoint_policies.save_only_these_names("jaxerode_hat_slope")
+)
 
 
 def _hats(s):
@@ -650,7 +661,7 @@ def _hat_interpolate_jvp(primals, tangents):
     # benchmarks/README.md).
     d_out = _hat_weighted_p.bind(cotangent_buffer(dxp), *disp)
     for slope, ds in zip(slopes, ddisp):
-        d_out = d_out + slope * cotangent_buffer(ds)
+        d_out = d_out + checkpoint_name(slope, "jaxerode_hat_slope") * cotangent_buffer(ds)
     return value, d_out
 
 
