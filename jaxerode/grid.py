@@ -16,7 +16,6 @@ Conventions (written once, used everywhere):
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import math
 
@@ -558,6 +557,12 @@ def _sample(xp, disp, with_bounds):
     if not with_bounds:
         return out
     nb = neighbours(xp)
+    if len(disp) >= 3:
+        # Reverse mode transposes the chain of selects below into one pad per neighbour; fused
+        # into their sum, the chain was recomputed for each of the 27: those kernels took 45% of
+        # the gradient's kernel time in the 3D flume at 32^3 (MacCormack, a trace). In 2D
+        # (9 neighbours) the buffers changed nothing at 128^2 and only add kernels.
+        nb = {k: cotangent_buffer(v) for k, v in nb.items()}
     # The containing cell spans offsets {0, sign(s)} per axis (sign(0) = +1, as floor() does).
     ahead = [s >= 0 for s in disp]
     lo = hi = nb[(0,) * xp.ndim]
