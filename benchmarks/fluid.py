@@ -74,7 +74,8 @@ shared host, runs in separate processes differed by more than the changes measur
 ``against_pressure_iterations``, ``against_code``, ``against_over_this`` and
 ``against_u_max_rel_diff`` (how far the two velocities ended apart); ``peak_rss_mb`` then covers both.
 In the gradient cases every forward run and gradient of both versions takes its turn, ``--repeats``
-rounds, and the line adds ``against_forward_ms``, ``against_grad_ms``,
+rounds (``grad_ms_min``/``grad_ms_max`` are this version's spread), and the line adds
+``against_forward_ms``, ``against_grad_ms``,
 ``against_grad_over_forward``, ``against_first_call_s``, ``against_grad_over_this`` and
 ``against_grad_max_rel_diff``.
 """
@@ -322,6 +323,7 @@ def run_jaxerode_grad(spec, args) -> dict:
     med = {k: statistics.median(v) for k, v in times.items()}
 
     def rel_diff(a, b):
+        assert len(jax.tree.leaves(a)) == len(jax.tree.leaves(b)), "the versions' Params differ"
         return max(
             float(jnp.max(jnp.abs(x - y)) / jnp.maximum(jnp.max(jnp.abs(y)), 1e-30))
             for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
@@ -361,7 +363,8 @@ def run_jaxerode_grad(spec, args) -> dict:
                     compile_s[("against", "forward")] + compile_s[("against", "grad")], 2
                 ),
                 "against_grad_over_this": round(ag / g_ms, 3),
-                # the same gradient from the same start: a check that both compute the same thing
+                # each version's gradient from its own spun-up start (the same where the two forward
+                # runs agree): a check that both compute the same thing
                 "against_grad_max_rel_diff": rel_diff(grads[("against", "grad")], g),
             }
         )
@@ -659,7 +662,7 @@ def main(argv=None) -> int:
     p.add_argument("--timeout", type=float, default=1800, help="seconds allowed per case subprocess")
     p.add_argument(
         "--against",
-        help="another checkout: its jaxerode runs the smoke cases in the same process, chunk by chunk in turn",
+        help="another checkout: its jaxerode runs every case in the same process, the two in turn",
     )
     p.add_argument("--case", help=argparse.SUPPRESS)
     p.add_argument("--peer-only", action="store_true", help=argparse.SUPPRESS)

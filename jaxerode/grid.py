@@ -274,7 +274,7 @@ def _linear_primitive(name, impl, abstract, transpose):
 _cotangent_buffer_p = _linear_primitive(
     "jaxerode_cotangent_buffer",
     lambda x: x,
-    lambda x: jax.core.ShapedArray(x.shape, x.dtype),
+    lambda x: jax.core.ShapedArray(x.shape, x.dtype, weak_type=x.weak_type),
     lambda ct, x: [materialise(ct)],
 )
 
@@ -547,7 +547,7 @@ def sample_displaced(xp: jnp.ndarray, disp, with_bounds: bool = False):
     # velocity) into each of the 3^d shifted reads and recomputes it 3^d times (measured: 2.5x to
     # 5x slower at 64^3).
     xp, disp = jax.lax.optimization_barrier((xp, list(disp)))
-    sampler = _sample_keeping_slopes if len(disp) < 3 else _sample_recomputed
+    sampler = _sample_keeping_slopes if len(disp) < 3 else _sample_recomputed  # 1D and 2D keep them
     return sampler(xp, disp, with_bounds)
 
 
@@ -556,17 +556,24 @@ def _sample(xp, disp, with_bounds):
     out = _hat_interpolate(xp, disp)
     if not with_bounds:
         return out
-    nb = neighbours(xp)
-    if len(disp) >= 3:
-        # Reverse mode transposes the chain of selects below into one pad per neighbour; fused
-        # into their sum, the chain was recomputed for each of the 27: those kernels took 45% of
-        # the gradient's kernel time in the 3D flume at 32^3 (MacCormack, a trace). In 2D
-        # (9 neighbours) the buffers changed nothing at 128^2 and only add kernels.
-        nb = {k: cotangent_buffer(v) for k, v in nb.items()}
     # The containing cell spans offsets {0, sign(s)} per axis (sign(0) = +1, as floor() does).
-    ahead = [s >= 0 for s in disp]
-    lo = hi = nb[(0,) * xp.ndim]
-    for offs, v in nb.items():
+    ahead = tuple(s >= 0 for s in disp)
+    lo, hi = _cell_bounds(xp, ahead)
+    return out, lo, hi
+
+
+def _bounds_chain(nb, ahead, index=False):
+    """The minimum and maximum over the neighbours ``nb`` (keyed by offset) inside the cell that
+    ``ahead`` (per axis: displacement >= 0) selects; with ``index=True`` also the position in
+    ``nb`` of the neighbour that attains each: at a tie the centre (the cell's own value), else the
+    first in ``nb``'s order; a NaN neighbour wins, as it makes the bound NaN."""
+    keys = list(nb)
+    centre = (0,) * len(ahead)
+    lo = hi = nb[centre]
+    if index:
+        start = jnp.full(jnp.broadcast_shapes(lo.shape, ahead[0].shape), keys.index(centre), jnp.int32)
+        ilo = ihi = start
+    for k, (offs, v) in enumerate(nb.items()):
         inside = True
         for a, o in enumerate(offs):
             if o == 1:
@@ -575,9 +582,96 @@ def _sample(xp, disp, with_bounds):
                 inside = inside & ~ahead[a]
         if inside is True:
             continue
+        if index:
+            ilo = jnp.where(inside & ((v < lo) | jnp.isnan(v)), k, ilo)
+            ihi = jnp.where(inside & ((v > hi) | jnp.isnan(v)), k, ihi)
         lo = jnp.where(inside, jnp.minimum(lo, v), lo)
         hi = jnp.where(inside, jnp.maximum(hi, v), hi)
-    return out, lo, hi
+    return (lo, hi, ilo, ihi) if index else (lo, hi)
+
+
+@jax.custom_jvp
+def _cell_bounds(xp, ahead):
+    return _bounds_chain(neighbours(xp, len(ahead)), ahead)
+
+
+@_cell_bounds.defjvp
+def _cell_bounds_jvp(primals, tangents):
+    # The tangent of each bound is the tangent of the neighbour that attains it (the first one at a
+    # tie, where autodiff of the chain would split it). Autodiff of the chain transposed it into one
+    # pad per neighbour, and XLA recomputed the chain inside each: in 3D those kernels took 45% of
+    # the gradient's kernel time (the 3D flume at 32^3, MacCormack, a trace). The pick is a primitive
+    # with a transpose in gather form (``_pick_spread``).
+    xp, ahead = primals
+    lo, hi, ilo, ihi = _bounds_chain(neighbours(xp, len(ahead)), ahead, index=True)
+    dxp = tangents[0]
+    d = len(ahead)
+    return (lo, hi), (_pick_p.bind(dxp, ilo, ndim=d), _pick_p.bind(dxp, ihi, ndim=d))
+
+
+def _pick(dxp, idx, *, ndim):
+    """``dxp[. + o_k]`` with ``k = idx`` per point, ``o_k`` the ``k``-th offset of ``neighbours``:
+    linear in the padded ``dxp``; leading axes broadcast."""
+    out = 0
+    for k, v in enumerate(neighbours(dxp, ndim).values()):
+        out = jnp.where(idx == k, v, out)
+    return out
+
+
+def _pick_spread(ct, idx, ndim):
+    """The transpose of :func:`_pick` in ``dxp``: ``dxp_bar[j] = sum_k [idx[j-1-o_k] = k]
+    ct[j-1-o_k]``, a gather over buffered copies of ``ct`` and ``idx`` padded by two (``idx`` by -1,
+    which picks nothing)."""
+    d = ndim
+    ct_p = jnp.pad(ct, [(0, 0)] * (ct.ndim - d) + [(2, 2)] * d)
+    idx_p = jnp.pad(idx, [(0, 0)] * (idx.ndim - d) + [(2, 2)] * d, constant_values=-1)
+    ct_p, idx_p = materialise((ct_p, idx_p))
+    n = ct.shape[ct.ndim - d :]
+    total = 0
+    for k, offs in enumerate(itertools.product((-1, 0, 1), repeat=d)):
+        sl = (Ellipsis,) + tuple(slice(1 - o, 1 - o + n[a] + 2) for a, o in enumerate(offs))
+        total = total + jnp.where(idx_p[sl] == k, ct_p[sl], jnp.zeros((), ct.dtype))
+    return total
+
+
+def _pick_abstract(dxp, idx, *, ndim):
+    lead = jnp.broadcast_shapes(dxp.shape[: dxp.ndim - ndim], idx.shape[: idx.ndim - ndim])
+    return jax.core.ShapedArray(lead + tuple(m - 2 for m in dxp.shape[dxp.ndim - ndim :]), dxp.dtype)
+
+
+def _pick_transpose(ct, dxp, idx, *, ndim):
+    if not ad.is_undefined_primal(dxp) or ad.is_undefined_primal(idx):
+        raise NotImplementedError("the neighbour pick is linear in its first operand only")
+    if type(ct) is ad.Zero:
+        return (ad.Zero(dxp.aval), None)
+    return (_unbroadcast(_pick_spread(ct, idx, ndim), dxp.aval.shape), None)
+
+
+def _pick_jvp(primals, tangents, *, ndim):
+    dxp, idx = primals
+    return _pick_p.bind(dxp, idx, ndim=ndim), _pick_p.bind(ad.instantiate_zeros(tangents[0]), idx, ndim=ndim)
+
+
+def _batch_in_front(args, dims, ndim):
+    """Every operand with the batch axis in front (size 1 where it has none) and as many leading
+    axes as the others (unit axes after the batch axis): the primitives broadcast leading axes
+    aligned from the right, so operands with fewer of them would otherwise misalign the batch."""
+    moved = [jnp.expand_dims(x, 0) if b is None else jnp.moveaxis(x, b, 0) for x, b in zip(args, dims)]
+    lead = max(x.ndim - ndim for x in moved)
+    return [x.reshape(x.shape[:1] + (1,) * (lead - x.ndim + ndim) + x.shape[1:]) for x in moved]
+
+
+def _pick_batch(args, dims, *, ndim):
+    return _pick_p.bind(*_batch_in_front(args, dims, ndim), ndim=ndim), 0
+
+
+_pick_p = jax.extend.core.Primitive("jaxerode_neighbour_pick")
+_pick_p.def_impl(_pick)
+_pick_p.def_abstract_eval(_pick_abstract)
+mlir.register_lowering(_pick_p, mlir.lower_fun(_pick, multiple_results=False))
+ad.primitive_transposes[_pick_p] = _pick_transpose
+ad.primitive_jvps[_pick_p] = _pick_jvp
+batching.primitive_batchers[_pick_p] = _pick_batch
 
 
 # Reverse mode keeps only ``xp`` and ``disp`` and recomputes the 3^d hat weights and the bounds:
@@ -723,10 +817,8 @@ def _hat_weighted_jvp(primals, tangents):
 
 
 def _hat_weighted_batch(args, dims):
-    # Every operand gets the batch axis in front (size 1 where it has none); the primitive
-    # broadcasts leading axes, so no operand is copied along the batch.
-    moved = [jnp.expand_dims(x, 0) if b is None else jnp.moveaxis(x, b, 0) for x, b in zip(args, dims)]
-    return _hat_weighted_p.bind(*moved), 0
+    # no operand is copied along the batch: the primitive broadcasts leading axes
+    return _hat_weighted_p.bind(*_batch_in_front(args, dims, len(args) - 1)), 0
 
 
 _hat_weighted_p = jax.extend.core.Primitive("jaxerode_hat_weighted")

@@ -71,6 +71,54 @@ def test_sample_displaced_derivatives_match_central_differences(ndim):
     assert abs(lhs - rhs) <= 1e-10 * abs(lhs)
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_cell_bounds_derivatives_match_central_differences_and_the_chain(ndim):
+    """The bounds of the containing cell (MacCormack's clamp) differentiate as the neighbour that
+    attains each: where no two neighbours tie, that equals float64 central differences and autodiff
+    of the plain min/max chain; reverse mode is its transpose (<J v, w> = <v, J^T w>), also under
+    vmap; at a tie the tangent is the first attaining neighbour's (the cell's own value first)."""
+    key = jax.random.PRNGKey(20 + ndim)
+    k = jax.random.split(key, ndim + 6)
+    shape = (5, 4, 6)[:ndim]
+    qp = jax.random.normal(k[0], tuple(n + 2 for n in shape), jnp.float64)
+    disp = [jax.random.uniform(k[1 + a], shape, jnp.float64, -0.9, 0.9) for a in range(ndim)]
+    dq = jax.random.normal(k[ndim + 1], qp.shape, jnp.float64)
+    bounds = lambda q: sample_displaced(q, disp, with_bounds=True)[1:]
+    chain = lambda q: grid_module._bounds_chain(grid_module.neighbours(q), tuple(s >= 0 for s in disp))
+    value, tangent = jax.jvp(bounds, (qp,), (dq,))
+    ref_value, ref_tangent = jax.jvp(chain, (qp,), (dq,))
+    h = 1e-6
+    fd = [(a - b) / (2 * h) for a, b in zip(bounds(qp + h * dq), bounds(qp - h * dq))]
+    for got, ref, diff in zip(tangent, ref_tangent, fd):
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got, diff, rtol=1e-7, atol=1e-8)
+    np.testing.assert_array_equal(value[0], ref_value[0])
+    w = [jax.random.normal(k[ndim + 2 + i], shape, jnp.float64) for i in range(2)]
+    ct = jax.vjp(bounds, qp)[1](tuple(w))[0]
+    lhs = float(sum(jnp.vdot(t, c) for t, c in zip(tangent, w)))
+    assert abs(lhs - float(jnp.vdot(ct, dq))) <= 1e-10 * abs(lhs)
+    batched = jax.vmap(lambda q: jax.vjp(bounds, q)[1](tuple(w))[0])(jnp.stack([qp, -qp]))
+    np.testing.assert_allclose(batched[0], ct, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(batched[1], jax.vjp(bounds, -qp)[1](tuple(w))[0], rtol=1e-12, atol=1e-12)
+    # displacements with a leading axis of their own (the primitive broadcasts it), tangents batched
+    two = [jnp.stack([s, -s]) for s in disp]
+    lead = lambda q: sample_displaced(q, two, with_bounds=True)[1]
+    got = jax.vmap(lambda t: jax.jvp(lead, (qp,), (t,))[1])(jnp.stack([dq, 2.0 * dq, -dq]))
+    for m, c in enumerate((1.0, 2.0, -1.0)):
+        for j in range(2):
+            each = lambda q, j=j: sample_displaced(q, [s[j] for s in two], with_bounds=True)[1]
+            np.testing.assert_allclose(got[m, j], jax.jvp(each, (qp,), (c * dq,))[1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        jax.vmap(lambda t: jax.jvp(bounds, (qp,), (t,))[1][1])(jnp.stack([dq, 2.0 * dq])),
+        jnp.stack([tangent[1], 2.0 * tangent[1]]),
+        rtol=1e-12,
+    )
+    flat = jnp.ones_like(qp)  # every neighbour ties: the tangent is the cell's own
+    own = grid_module.neighbours(dq)[(0,) * ndim]
+    for t in jax.jvp(bounds, (flat,), (dq,))[1]:
+        np.testing.assert_array_equal(t, own)
+
+
 def test_sample_displaced_derivatives_under_vmap_equal_those_of_each_member():
     """The tangent's weighted sum is a primitive with its own transpose and batching rule: batched
     forward mode (as ``jax.jacfwd`` runs it) and reverse mode with a batch that only the
@@ -229,9 +277,10 @@ def test_cotangent_buffer_is_the_identity_and_buffers_only_the_cotangent():
     np.testing.assert_allclose(
         jax.vmap(jax.grad(f))(x[:, None]), (2.0 * x * jnp.cos(x * x))[:, None], rtol=1e-12
     )
-    assert " while(" not in jax.jit(f).lower(x).compile().as_text()
-    assert " while(" not in jax.jit(lambda y, t: jax.jvp(f, (y,), (t,))).lower(x, x).compile().as_text()
-    assert " while(" in jax.jit(jax.grad(f)).lower(x).compile().as_text()
+    if jax.default_backend() == "cpu":  # materialise adds its loop on the CPU only
+        assert " while(" not in jax.jit(f).lower(x).compile().as_text()
+        assert " while(" not in jax.jit(lambda y, t: jax.jvp(f, (y,), (t,))).lower(x, x).compile().as_text()
+        assert " while(" in jax.jit(jax.grad(f)).lower(x).compile().as_text()
 
 
 def test_one_solid_takes_its_velocity_everywhere_as_the_nearest_solid_rule_gives():
