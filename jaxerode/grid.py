@@ -254,6 +254,19 @@ def _weighted_slices_transpose(ct, x, *, starts, coeffs, shape):
     return [_weighted_slices_p.bind(ct_p, starts=back, coeffs=coeffs, shape=full)]
 
 
+def _primitive(name, impl, abstract, transpose, jvp, batch):
+    """A primitive with one output, lowered through ``impl``'s ``jnp`` code, with its own
+    transpose, JVP and batching rules."""
+    prim = jax.extend.core.Primitive(name)
+    prim.def_impl(impl)
+    prim.def_abstract_eval(abstract)
+    mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
+    ad.primitive_transposes[prim] = transpose
+    ad.primitive_jvps[prim] = jvp
+    batching.primitive_batchers[prim] = batch
+    return prim
+
+
 def _linear_primitive(name, impl, abstract, transpose):
     """A primitive linear in its one array argument that acts on its trailing axes: lowered
     through ``impl``'s ``jnp`` code, transposed by ``transpose``, batched on a leading axis."""
@@ -665,13 +678,9 @@ def _pick_batch(args, dims, *, ndim):
     return _pick_p.bind(*_batch_in_front(args, dims, ndim), ndim=ndim), 0
 
 
-_pick_p = jax.extend.core.Primitive("jaxerode_neighbour_pick")
-_pick_p.def_impl(_pick)
-_pick_p.def_abstract_eval(_pick_abstract)
-mlir.register_lowering(_pick_p, mlir.lower_fun(_pick, multiple_results=False))
-ad.primitive_transposes[_pick_p] = _pick_transpose
-ad.primitive_jvps[_pick_p] = _pick_jvp
-batching.primitive_batchers[_pick_p] = _pick_batch
+_pick_p = _primitive(
+    "jaxerode_neighbour_pick", _pick, _pick_abstract, _pick_transpose, _pick_jvp, _pick_batch
+)
 
 
 # Reverse mode keeps only ``xp`` and ``disp`` and recomputes the 3^d hat weights and the bounds:
@@ -821,10 +830,11 @@ def _hat_weighted_batch(args, dims):
     return _hat_weighted_p.bind(*_batch_in_front(args, dims, len(args) - 1)), 0
 
 
-_hat_weighted_p = jax.extend.core.Primitive("jaxerode_hat_weighted")
-_hat_weighted_p.def_impl(_hat_weighted)
-_hat_weighted_p.def_abstract_eval(_hat_weighted_abstract)
-mlir.register_lowering(_hat_weighted_p, mlir.lower_fun(_hat_weighted, multiple_results=False))
-ad.primitive_transposes[_hat_weighted_p] = _hat_weighted_transpose
-ad.primitive_jvps[_hat_weighted_p] = _hat_weighted_jvp
-batching.primitive_batchers[_hat_weighted_p] = _hat_weighted_batch
+_hat_weighted_p = _primitive(
+    "jaxerode_hat_weighted",
+    _hat_weighted,
+    _hat_weighted_abstract,
+    _hat_weighted_transpose,
+    _hat_weighted_jvp,
+    _hat_weighted_batch,
+)
