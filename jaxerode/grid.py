@@ -254,33 +254,32 @@ def _weighted_slices_transpose(ct, x, *, starts, coeffs, shape):
     return [_weighted_slices_p.bind(ct_p, starts=back, coeffs=coeffs, shape=full)]
 
 
-def _primitive(name, impl, abstract, transpose, jvp, batch):
-    """A primitive with one output, lowered through ``impl``'s ``jnp`` code, with its own
-    transpose, JVP and batching rules."""
+def _primitive(name, impl, abstract, transpose=None, jvp=None, batch=None):
+    """A primitive with one output, lowered through ``impl``'s ``jnp`` code, with the transpose,
+    JVP and batching rules given."""
     prim = jax.extend.core.Primitive(name)
     prim.def_impl(impl)
     prim.def_abstract_eval(abstract)
     mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
-    ad.primitive_transposes[prim] = transpose
-    ad.primitive_jvps[prim] = jvp
-    batching.primitive_batchers[prim] = batch
+    if transpose is not None:
+        ad.primitive_transposes[prim] = transpose
+    if jvp is not None:
+        ad.primitive_jvps[prim] = jvp
+    if batch is not None:
+        batching.primitive_batchers[prim] = batch
     return prim
 
 
 def _linear_primitive(name, impl, abstract, transpose):
     """A primitive linear in its one array argument that acts on its trailing axes: lowered
     through ``impl``'s ``jnp`` code, transposed by ``transpose``, batched on a leading axis."""
-    prim = jax.extend.core.Primitive(name)
 
     def batch(args, dims, **params):
         (x,), (b,) = args, dims
         return prim.bind(jnp.moveaxis(x, b, 0), **params), 0
 
-    prim.def_impl(impl)
-    prim.def_abstract_eval(abstract)
-    mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
+    prim = _primitive(name, impl, abstract, batch=batch)
     ad.deflinear2(prim, transpose)
-    batching.primitive_batchers[prim] = batch
     return prim
 
 
@@ -641,8 +640,7 @@ def _pick_spread(ct, idx, ndim):
     ct_p, idx_p = materialise((ct_p, idx_p))
     n = ct.shape[ct.ndim - d :]
     total = 0
-    for k, offs in enumerate(itertools.product((-1, 0, 1), repeat=d)):
-        sl = (Ellipsis,) + tuple(slice(1 - o, 1 - o + n[a] + 2) for a, o in enumerate(offs))
+    for k, _, sl in _back_slices(n):
         total = total + jnp.where(idx_p[sl] == k, ct_p[sl], jnp.zeros((), ct.dtype))
     return total
 
@@ -687,8 +685,8 @@ _pick_p = _primitive(
 # kept, they were most of a step's intermediates (1100 floats per cell at 32^3). In 2D it also keeps
 # the d slopes of the tangent rule (``_hat_interpolate_jvp``): recomputed, they were the costliest
 # kernels left in the gradient at 128^2 (2D gradient through 10 steps 7% faster, 4% more
-# intermediates a step); in 3D their contractions share the value's, and keeping them was slower
-# (measured at 32^3; benchmarks/README.md).
+# intermediates a step; scratch runs); in 3D their contractions share the value's, and keeping them
+# was not faster (264 against 251 ms, one scratch gradient through 10 steps at 32^3).
 _sample_recomputed = jax.checkpoint(_sample, static_argnums=(2,))
 _sample_keeping_slopes = jax.checkpoint(
     _sample, static_argnums=(2,), policy=jax.checkpoint_policies.save_only_these_names("jaxerode_hat_slope")
@@ -778,6 +776,14 @@ def _hat_weighted(dxp, *disp):
     return _hat_sums(neighbours(dxp, len(disp)), disp)
 
 
+def _back_slices(n):
+    """``(k, offsets, index)`` per neighbour offset in ``neighbours``' order: ``index`` reads, from
+    an array padded by two on its last ``len(n)`` axes (inner sizes ``n``), the values at ``j - 1 -
+    offsets`` for every ``j`` of the padded input (``n + 2``): what a gather-form transpose sums."""
+    for k, offs in enumerate(itertools.product((-1, 0, 1), repeat=len(n))):
+        yield k, offs, (Ellipsis,) + tuple(slice(1 - o, 1 - o + n[a] + 2) for a, o in enumerate(offs))
+
+
 def _hat_spread(ct, disp):
     """The transpose of :func:`_hat_weighted` in ``dxp``: ``dxp_bar[j] = sum_o w_o(disp[j-1-o])
     ct[j-1-o]``, written as a gather over copies of ``ct`` and ``disp`` padded by two zeros (zero
@@ -789,8 +795,7 @@ def _hat_spread(ct, disp):
     disp_p = [jnp.pad(s, widths[-s.ndim :]) for s in disp]
     n = ct.shape[ct.ndim - d :]
     total = 0
-    for offs in itertools.product((-1, 0, 1), repeat=d):
-        idx = (Ellipsis,) + tuple(slice(1 - o, 1 - o + n[a] + 2) for a, o in enumerate(offs))
+    for _, offs, idx in _back_slices(n):
         weight = math.prod(_hats(s[idx])[o + 1] for s, o in zip(disp_p, offs))
         total = total + weight * ct_p[idx]
     return total
