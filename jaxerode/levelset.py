@@ -195,7 +195,8 @@ def _stages_scanned(fn, phi, dt, *consts):
     zero = jnp.zeros_like(phi)
     # Reverse mode keeps only each stage's inputs and recomputes the rate's intermediates inside
     # the transposed stage: stacked over the three stages, those intermediates were written and
-    # copied once a stage in the backward pass (a third of a 128x64 flume's gradient).
+    # copied once a stage in the backward pass (at 128x64 the flume's gradient took a quarter to a
+    # third less time so; docs/architecture.md, "Runge-Kutta stages").
     # prevent_cse=False: inside a scan nothing can be CSE'd across the recomputation.
     stage = jax.checkpoint(stage, prevent_cse=False)
     (_, _, acc), _ = jax.lax.scan(stage, (phi, zero, zero), (arrival, weight))
