@@ -195,9 +195,10 @@ def _stages_scanned(fn, phi, dt, *consts):
     zero = jnp.zeros_like(phi)
     # Reverse mode keeps only each stage's inputs and recomputes the rate's intermediates inside
     # the transposed stage: stacked over the three stages, those intermediates were written and
-    # copied once a stage in the backward pass (at 128x64 the flume's gradient took a quarter to a
-    # third less time so; docs/architecture.md, "Runge-Kutta stages").
-    # prevent_cse=False: inside a scan nothing can be CSE'd across the recomputation.
+    # copied once a stage in the backward pass (at 128x64 the flume's gradient became a quarter to
+    # a third faster; docs/architecture.md, "Runge-Kutta stages"). prevent_cse=False: the
+    # recomputation runs in the transposed scan's body, apart from the forward loop, so there is
+    # nothing for XLA to merge it with, and the barrier would only block fusion.
     stage = jax.checkpoint(stage, prevent_cse=False)
     (_, _, acc), _ = jax.lax.scan(stage, (phi, zero, zero), (arrival, weight))
     return phi + dt / 6.0 * acc
@@ -213,8 +214,8 @@ def _rk3(fn, phi, dt, *consts):
 def _rk3_jvp(fn, primals, tangents):
     # Differentiated, the stages are a scan, so the rate's derivative (WENO5 per axis and side)
     # is compiled once instead of three times (docs/architecture.md, "Runge-Kutta stages"); reverse
-    # mode transposes this rule. The checkpoint keeps only the stages' inputs for the backward
-    # pass. Inputs whose tangent is a symbolic zero (spacings, masks) stay constants, as autodiff
+    # mode transposes this rule. This checkpoint keeps only the step's inputs for the backward
+    # pass (and _stages_scanned checkpoints each stage inside the scan). Inputs whose tangent is a symbolic zero (spacings, masks) stay constants, as autodiff
     # would keep them.
     flat_p, tree = jax.tree.flatten(primals)
     flat_t = jax.tree.leaves(tangents, is_leaf=_is_symbolic_zero)
