@@ -215,8 +215,8 @@ def _rk3_jvp(fn, primals, tangents):
     # Differentiated, the stages are a scan, so the rate's derivative (WENO5 per axis and side)
     # is compiled once instead of three times (docs/architecture.md, "Runge-Kutta stages"); reverse
     # mode transposes this rule. This checkpoint keeps only the step's inputs for the backward
-    # pass (and _stages_scanned checkpoints each stage inside the scan). Inputs whose tangent is a symbolic zero (spacings, masks) stay constants, as autodiff
-    # would keep them.
+    # pass (and _stages_scanned checkpoints each stage inside the scan). Inputs whose tangent is a
+    # symbolic zero (spacings, masks) stay constants, as autodiff would keep them.
     flat_p, tree = jax.tree.flatten(primals)
     flat_t = jax.tree.leaves(tangents, is_leaf=_is_symbolic_zero)
     live = [not _is_symbolic_zero(t) for t in flat_t]
