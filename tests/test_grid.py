@@ -429,14 +429,15 @@ def test_rollout_checkpoint_modes_recompute_what_they_say():
     ``"step"`` one around every step as well. Counted in the rollouts' jaxprs (a scan's body is
     the step's own jaxpr). Then the three modes' float64 gradients agree to roundoff (each mode's
     gradient also meets central differences: "step" in test_erosion, "chunk" in test_sediment,
-    "none" in test_acid). A Jacobi-preconditioned solve keeps the three compilations small: the
-    modes differ only in what the rollout recomputes, not in the step."""
+    "none" in test_acid). A Jacobi-preconditioned solve and semi-Lagrangian advection keep the
+    three compilations small: the modes differ only in what the rollout recomputes, not in the step."""
     g = je.Grid((8, 8), 1.0 / 8)
     cfg = je.Config(
         g,
         scalars=(je.ScalarField("smoke"),),
         buoyancy_density="smoke",
         pressure=je.PressureConfig(preconditioner="jacobi"),
+        advection="semi_lagrangian",
     )
     params = je.make_params(cfg, gravity=[0.0, -1.0], buoyancy_density=-1.0)
     state = je.make_state(cfg, scalars={"smoke": jnp.ones(g.shape)}, dt=0.02)
