@@ -426,11 +426,12 @@ def _remat_count(f, *args) -> int:
 
 def test_rollout_checkpoint_modes_recompute_what_they_say():
     """``"none"`` adds no checkpoint to those inside a step; ``"chunk"`` adds the chunks' and
-    ``"step"`` one around every step as well. Counted in the rollouts' jaxprs (a scan's body is
-    the step's own jaxpr). Then the three modes' float64 gradients agree to roundoff (each mode's
-    gradient also meets central differences: "step" in test_erosion, "chunk" in test_sediment,
-    "none" in test_acid). A Jacobi-preconditioned solve and semi-Lagrangian advection keep the
-    three compilations small: the modes differ only in what the rollout recomputes, not in the step."""
+    ``"step"`` one around every step as well (``"auto"``, which keeps four 8x8 steps, counts as
+    ``"none"``). Counted in the rollouts' jaxprs (a scan's body is the step's own jaxpr). Then the
+    three modes' float64 gradients agree to roundoff (each mode's gradient also meets central
+    differences: "step" in test_erosion, "chunk" in test_sediment, "none" in test_acid). A
+    Jacobi-preconditioned solve and semi-Lagrangian advection keep the three compilations small:
+    the modes differ only in what the rollout recomputes, not in the step."""
     g = je.Grid((8, 8), 1.0 / 8)
     cfg = je.Config(
         g,
