@@ -68,6 +68,70 @@ def _weno5(v1, v2, v3, v4, v5):
     return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
 
 
+def _weno5_partials(v1, v2, v3, v4, v5):
+    """``_weno5`` and its five partial derivatives, in closed form:
+    ``sum_i w_i (dp_i - 2 (p_i - weno) ds_i / (eps + s_i))`` with ``w_i = a_i / sum a``."""
+    A1, B1 = v1 - 2 * v2 + v3, v1 - 4 * v2 + 3 * v3
+    A2, B2 = v2 - 2 * v3 + v4, v2 - v4
+    A3, B3 = v3 - 2 * v4 + v5, 3 * v3 - 4 * v4 + v5
+    s1 = 13.0 / 12.0 * A1**2 + 0.25 * B1**2
+    s2 = 13.0 / 12.0 * A2**2 + 0.25 * B2**2
+    s3 = 13.0 / 12.0 * A3**2 + 0.25 * B3**2
+    a1 = 0.1 / (_WENO_EPS + s1) ** 2
+    a2 = 0.6 / (_WENO_EPS + s2) ** 2
+    a3 = 0.3 / (_WENO_EPS + s3) ** 2
+    p1 = v1 / 3.0 - 7.0 / 6.0 * v2 + 11.0 / 6.0 * v3
+    p2 = -v2 / 6.0 + 5.0 / 6.0 * v3 + v4 / 3.0
+    p3 = v3 / 3.0 + 5.0 / 6.0 * v4 - v5 / 6.0
+    total = a1 + a2 + a3
+    weno = (a1 * p1 + a2 * p2 + a3 * p3) / total
+    q1, q2, q3 = a1 / total, a2 / total, a3 / total
+    # d s_i = e_i d A_i + f_i d B_i; d w = sum_i q_i d p_i + r_i d s_i
+    e1, e2, e3 = 13.0 / 6.0 * A1, 13.0 / 6.0 * A2, 13.0 / 6.0 * A3
+    f1, f2, f3 = 0.5 * B1, 0.5 * B2, 0.5 * B3
+    r1 = -2.0 * q1 * (p1 - weno) / (_WENO_EPS + s1)
+    r2 = -2.0 * q2 * (p2 - weno) / (_WENO_EPS + s2)
+    r3 = -2.0 * q3 * (p3 - weno) / (_WENO_EPS + s3)
+    g1 = q1 / 3.0 + r1 * (e1 + f1)
+    g2 = -7.0 / 6.0 * q1 + r1 * (-2 * e1 - 4 * f1) - q2 / 6.0 + r2 * (e2 + f2)
+    g3 = 11.0 / 6.0 * q1 + r1 * (e1 + 3 * f1) + 5.0 / 6.0 * q2 - 2 * r2 * e2 + q3 / 3.0 + r3 * (e3 + 3 * f3)
+    g4 = q2 / 3.0 + r2 * (e2 - f2) + 5.0 / 6.0 * q3 + r3 * (-2 * e3 - 4 * f3)
+    g5 = -q3 / 6.0 + r3 * (e3 + f3)
+    return weno, (g1, g2, g3, g4, g5)
+
+
+def _weno_slices(d, axis: int, n: int):
+    return [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
+
+
+# (D^-, D^+) from the differences d: D^-_i = weno(d[i..i+4]), D^+_i = weno(d[i+5..i+1]).
+_MINUS, _PLUS = (0, 1, 2, 3, 4), (5, 4, 3, 2, 1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _weno_pair(d, axis: int, n: int):
+    """``(D^-, D^+)`` of the ``n`` interior cells from the first differences ``d`` (``n + 5``
+    along ``axis``)."""
+    v = _weno_slices(d, axis, n)
+    return _weno5(*[v[k] for k in _MINUS]), _weno5(*[v[k] for k in _PLUS])
+
+
+@_weno_pair.defjvp
+def _weno_pair_jvp(axis, n, primals, tangents):
+    # The exact derivative as five weights per side times the differences' tangents, the weights
+    # computed once from the primal: reverse mode keeps those ten arrays and transposes ten
+    # products, where autodiff kept and transposed every intermediate of both combinations, and
+    # forward mode shares the weights between tangents.
+    (d,), (dd,) = primals, tangents
+    v, dv = _weno_slices(d, axis, n), _weno_slices(dd, axis, n)
+    out, tan = [], []
+    for ks in (_MINUS, _PLUS):
+        value, weights = _weno5_partials(*[v[k] for k in ks])
+        out.append(value)
+        tan.append(sum(w * dv[k] for w, k in zip(weights, ks)))
+    return tuple(out), tuple(tan)
+
+
 def _minabs(a, b):
     return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
 
@@ -81,10 +145,7 @@ def _one_sided_padded(p, axis: int, h, scheme: str):
     d = jnp.diff(p, axis=axis) / h
     if scheme == "weno5":
         # cell i of the interior is p[i + 3]: D^-_i = d[i + 2], D^+_i = d[i + 3]
-        v = [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
-        minus = _weno5(v[0], v[1], v[2], v[3], v[4])
-        plus = _weno5(v[5], v[4], v[3], v[2], v[1])
-        return minus, plus
+        return _weno_pair(d, axis, n)
     # eno2: D^-_i = d[i + 1], D^+_i = d[i + 2]; second differences at cell i are dd[i + 1]
     dd = jnp.diff(d, axis=axis) / h
     dm = jax.lax.slice_in_dim(d, 1, 1 + n, axis=axis)

@@ -210,6 +210,50 @@ def test_gradients_through_motion_and_reinit():
     np.testing.assert_allclose(fwd_phi, rev_phi, rtol=1e-10)
 
 
+def test_weno5_derivative_rule_matches_autodiff_of_the_formula():
+    """``one_sided``'s WENO5 derivatives have a closed-form derivative rule: their values are the
+    formula's bit for bit, and the first derivatives (forward and reverse) equal autodiff of the
+    formula, on a smooth field and on one with kinks (float64); so does a second derivative where
+    it is not roundoff (the smooth field across the circle's x)."""
+    n, h = 16, 1.0 / 16
+    x = _cells((n, n), h)
+    fields = (
+        jnp.sqrt((x[..., 0] - 0.45) ** 2 + (x[..., 1] - 0.55) ** 2) - 0.3,
+        jnp.abs(x[..., 0] - 0.5) - jnp.abs(x[..., 1] - 0.4) + 0.1 * jnp.sin(9.0 * x[..., 1]),
+    )
+    direction = jnp.cos(3.0 * x[..., 0]) * x[..., 1]
+    weight = jnp.sin(4.0 * x[..., 0] + 1.0)
+
+    def formula(q, axis):
+        d = jnp.diff(ls._pad_linear(q, axis, 3), axis=axis) / h
+        v = [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
+        return ls._weno5(*v[:5]), ls._weno5(v[5], v[4], v[3], v[2], v[1])
+
+    def checks(fn, q):
+        loss = lambda q: sum(jnp.sum(w * o) for w, o in zip((weight, direction), fn(q)))
+        tangent = jax.jvp(fn, (q,), (direction,))[1]
+        hvp = jax.jvp(jax.grad(loss), (q,), (direction,))[1]
+        return fn(q), tangent, jax.grad(loss)(q), hvp
+
+    for axis in (0, 1):
+        rule = jax.jit(lambda q, axis=axis: checks(lambda r: ls.one_sided(r, axis, h), q))
+        ref = jax.jit(lambda q, axis=axis: checks(lambda r: formula(r, axis), q))
+        for q in fields:
+            (value, tangent, grad, hvp), (value_ref, tangent_ref, grad_ref, hvp_ref) = rule(q), ref(q)
+            for a, b in zip(value, value_ref):
+                assert np.array_equal(a, b)
+            for got, want in zip((*tangent, grad), (*tangent_ref, grad_ref)):
+                scale = float(jnp.max(jnp.abs(want)))
+                assert scale > 0
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * scale)
+            # Elsewhere the second derivative is 1e-12 to 1e-2 against a gradient of 50: roundoff
+            # of the weights' 1 / (eps + s)^2 (eps = 1e-6), which neither side computes exactly.
+            if q is fields[0] and axis == 0:
+                scale = float(jnp.max(jnp.abs(hvp_ref)))
+                assert scale > 1e3
+                np.testing.assert_allclose(hvp, hvp_ref, rtol=0, atol=1e-10 * scale)
+
+
 def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
     """``rk3`` runs its stages unrolled and differentiates a scan of them: the value is the
     unrolled arithmetic bit for bit, and forward and reverse derivatives (with respect to the
