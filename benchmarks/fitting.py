@@ -19,9 +19,9 @@ Cases:
   seconds JAX spent tracing, lowering and XLA compiling in the case (``jax.monitoring``'s events).
 * ``gradient_cost``: on the flume rolled out for ``--grad-steps`` steps (default 200 of 0.002 s;
   both k and tau_c free, the SDF loss), the compiled time of one gradient over one compiled forward
-  rollout (the loss), median of ``--repeats`` runs, compile excluded: ``grad_over_forward_rev``
-  (``jax.grad``, target <= 3) and ``grad_over_forward_fwd`` (``jax.jacfwd`` with n = 2 parameters,
-  target <= 1 + n).
+  rollout (the loss), medians of ``--repeats`` rounds in which the three take turns, compile
+  excluded: ``grad_over_forward_rev`` (``jax.grad``, target <= 3) and ``grad_over_forward_fwd``
+  (``jax.jacfwd`` with n = 2 parameters, target <= 1 + n).
 * ``long_rollout_memory``: the peak resident memory of a reverse-mode gradient through ``--mem-steps``
   steps (default 1000) of a 3D flume at 64^3 fluid cells with an eroding block, in a subprocess of
   its own. ``peak_rss_mb`` is that process's peak, compilation included (``rss_before_grad_mb``:
@@ -41,6 +41,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -53,7 +54,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))  # the repository root holds the fitting package
 
-from common import emit, load_avg, log, machine, peak_rss_mb
+from common import emit, interleaved, load_avg, log, machine, peak_rss_mb
 
 CASES = ("erosion", "arrhenius", "settling", "gradient_cost", "long_rollout_memory")
 QUICK = ("erosion", "arrhenius", "settling", "gradient_cost")
@@ -151,17 +152,6 @@ def recovery(case: str, max_steps: int) -> dict:
     }
 
 
-def _median_time(fn, x, repeats):
-    import jax
-
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), min(times), max(times)
-
-
 def gradient_cost(steps: int, repeats: int) -> dict:
     """Compiled gradient time over compiled forward time, reverse and forward mode."""
     jax = _x64()
@@ -191,19 +181,26 @@ def gradient_cost(steps: int, repeats: int) -> dict:
         "rev": jax.jit(jax.grad(problem.loss)),
         "fwd": jax.jit(jax.jacfwd(problem.loss)),
     }
-    med = {}
     for name, fn in fns.items():
         t0 = time.perf_counter()
         value = jax.block_until_ready(fn(theta))
         out[f"compile_s_{name}"] = round(time.perf_counter() - t0, 2)
         if not np.all(np.isfinite(np.asarray(value))):
             out["finite"] = False
-        m, lo, hi = _median_time(fn, theta, repeats)
-        med[name] = m
-        out[f"ms_{name}"] = round(1e3 * m, 2)
-        out[f"ms_{name}_min"] = round(1e3 * lo, 2)
-        out[f"ms_{name}_max"] = round(1e3 * hi, 2)
-        log(f"  {name}: compile {out[f'compile_s_{name}']} s, median {out[f'ms_{name}']} ms")
+        log(f"  {name}: compile {out[f'compile_s_{name}']} s")
+    # The three take turns, round by round, so that each ratio compares runs on the same host
+    # state: this host's speed drifted by a factor of two within an hour (benchmarks/README.md).
+    calls = {
+        name: functools.partial(lambda fn: jax.block_until_ready(fn(theta)), fn) for name, fn in fns.items()
+    }
+    times = interleaved(calls, repeats)
+    med = {}
+    for name, ms in times.items():
+        med[name] = statistics.median(ms)
+        out[f"ms_{name}"] = round(med[name], 2)
+        out[f"ms_{name}_min"] = round(min(ms), 2)
+        out[f"ms_{name}_max"] = round(max(ms), 2)
+        log(f"  {name}: median {out[f'ms_{name}']} ms")
     out.setdefault("finite", True)
     out["grad_over_forward_rev"] = round(med["rev"] / med["forward"], 3)
     out["grad_over_forward_fwd"] = round(med["fwd"] / med["forward"], 3)
