@@ -70,7 +70,7 @@ def _weno5(v1, v2, v3, v4, v5):
 
 def _weno5_partials(v1, v2, v3, v4, v5):
     """``_weno5`` and its five partial derivatives, in closed form:
-    ``sum_i w_i (dp_i - 2 (p_i - weno) ds_i / (eps + s_i))`` with ``w_i = a_i / sum a``."""
+    ``sum_i q_i (dp_i - 2 (p_i - weno) ds_i / (eps + s_i))`` with ``q_i = a_i / sum a``."""
     A1, B1 = v1 - 2 * v2 + v3, v1 - 4 * v2 + 3 * v3
     A2, B2 = v2 - 2 * v3 + v4, v2 - v4
     A3, B3 = v3 - 2 * v4 + v5, 3 * v3 - 4 * v4 + v5
@@ -86,7 +86,7 @@ def _weno5_partials(v1, v2, v3, v4, v5):
     total = a1 + a2 + a3
     weno = (a1 * p1 + a2 * p2 + a3 * p3) / total
     q1, q2, q3 = a1 / total, a2 / total, a3 / total
-    # d s_i = e_i d A_i + f_i d B_i; d w = sum_i q_i d p_i + r_i d s_i
+    # d s_i = e_i d A_i + f_i d B_i; d weno = sum_i q_i d p_i + r_i d s_i
     e1, e2, e3 = 13.0 / 6.0 * A1, 13.0 / 6.0 * A2, 13.0 / 6.0 * A3
     f1, f2, f3 = 0.5 * B1, 0.5 * B2, 0.5 * B3
     r1 = -2.0 * q1 * (p1 - weno) / (_WENO_EPS + s1)
@@ -101,6 +101,7 @@ def _weno5_partials(v1, v2, v3, v4, v5):
 
 
 def _weno_slices(d, axis: int, n: int):
+    """The six windows ``d[k : k + n]`` along ``axis``, k = 0..5."""
     return [jax.lax.slice_in_dim(d, k, k + n, axis=axis) for k in range(6)]
 
 
@@ -118,17 +119,17 @@ def _weno_pair(d, axis: int, n: int):
 
 @_weno_pair.defjvp
 def _weno_pair_jvp(axis, n, primals, tangents):
-    # The exact derivative as five weights per side times the differences' tangents, the weights
-    # computed once from the primal: reverse mode keeps those ten arrays and transposes ten
-    # products, where autodiff kept and transposed every intermediate of both combinations, and
-    # forward mode shares the weights between tangents.
+    # The exact derivative as five partials per side times the differences' tangents, the
+    # partials computed once from the primal: reverse mode keeps those ten arrays and transposes
+    # ten products, where autodiff kept and transposed every intermediate of both combinations,
+    # and forward mode shares the partials between tangents.
     (d,), (dd,) = primals, tangents
     v, dv = _weno_slices(d, axis, n), _weno_slices(dd, axis, n)
     out, tan = [], []
     for ks in (_MINUS, _PLUS):
-        value, weights = _weno5_partials(*[v[k] for k in ks])
+        value, partials = _weno5_partials(*[v[k] for k in ks])
         out.append(value)
-        tan.append(sum(w * dv[k] for w, k in zip(weights, ks)))
+        tan.append(sum(g * dv[k] for g, k in zip(partials, ks)))
     return tuple(out), tuple(tan)
 
 

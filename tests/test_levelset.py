@@ -214,14 +214,16 @@ def test_weno5_derivative_rule_matches_autodiff_of_the_formula():
     """``one_sided``'s WENO5 derivatives have a closed-form derivative rule: their values are the
     formula's bit for bit, and the first derivatives (forward and reverse) equal autodiff of the
     formula, on a smooth field and on one with kinks (float64); so does a second derivative where
-    it is not roundoff (the smooth field across the circle's x)."""
+    it is not roundoff."""
     n, h = 16, 1.0 / 16
     x = _cells((n, n), h)
     fields = (
         jnp.sqrt((x[..., 0] - 0.45) ** 2 + (x[..., 1] - 0.55) ** 2) - 0.3,
         jnp.abs(x[..., 0] - 0.5) - jnp.abs(x[..., 1] - 0.4) + 0.1 * jnp.sin(9.0 * x[..., 1]),
     )
-    direction = jnp.cos(3.0 * x[..., 0]) * x[..., 1]
+    # not linear along either axis: WENO5 of differences shifted by a constant shifts by it, so
+    # a direction linear along the axis would test only that the partials sum to one
+    direction = jnp.cos(3.0 * x[..., 0]) * jnp.sin(5.0 * x[..., 1] + 0.2)
     weight = jnp.sin(4.0 * x[..., 0] + 1.0)
 
     def formula(q, axis):
@@ -235,10 +237,11 @@ def test_weno5_derivative_rule_matches_autodiff_of_the_formula():
         hvp = jax.jvp(jax.grad(loss), (q,), (direction,))[1]
         return fn(q), tangent, jax.grad(loss)(q), hvp
 
+    second = 0
     for axis in (0, 1):
         rule = jax.jit(lambda q, axis=axis: checks(lambda r: ls.one_sided(r, axis, h), q))
         ref = jax.jit(lambda q, axis=axis: checks(lambda r: formula(r, axis), q))
-        for q in fields:
+        for i, q in enumerate(fields):
             (value, tangent, grad, hvp), (value_ref, tangent_ref, grad_ref, hvp_ref) = rule(q), ref(q)
             for a, b in zip(value, value_ref):
                 assert np.array_equal(a, b)
@@ -246,12 +249,14 @@ def test_weno5_derivative_rule_matches_autodiff_of_the_formula():
                 scale = float(jnp.max(jnp.abs(want)))
                 assert scale > 0
                 np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * scale)
-            # Elsewhere the second derivative is 1e-12 to 1e-2 against a gradient of 50: roundoff
-            # of the weights' 1 / (eps + s)^2 (eps = 1e-6), which neither side computes exactly.
-            if q is fields[0] and axis == 0:
+            # The kinked field is piecewise linear along axis 0: there the second derivative is
+            # roundoff (0.03 against a gradient of 50) and neither side computes it exactly.
+            if (i, axis) != (1, 0):
                 scale = float(jnp.max(jnp.abs(hvp_ref)))
-                assert scale > 1e3
+                assert scale > 10
                 np.testing.assert_allclose(hvp, hvp_ref, rtol=0, atol=1e-10 * scale)
+                second += 1
+    assert second == 3
 
 
 def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
