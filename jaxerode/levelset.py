@@ -54,23 +54,10 @@ def _pad_linear(phi, axis: int, width: int):
     return jnp.concatenate([lo, phi, hi], axis=axis)
 
 
-def _weno5(v1, v2, v3, v4, v5):
-    """Jiang-Peng WENO5 combination of five consecutive first differences."""
-    s1 = 13.0 / 12.0 * (v1 - 2 * v2 + v3) ** 2 + 0.25 * (v1 - 4 * v2 + 3 * v3) ** 2
-    s2 = 13.0 / 12.0 * (v2 - 2 * v3 + v4) ** 2 + 0.25 * (v2 - v4) ** 2
-    s3 = 13.0 / 12.0 * (v3 - 2 * v4 + v5) ** 2 + 0.25 * (3 * v3 - 4 * v4 + v5) ** 2
-    a1 = 0.1 / (_WENO_EPS + s1) ** 2
-    a2 = 0.6 / (_WENO_EPS + s2) ** 2
-    a3 = 0.3 / (_WENO_EPS + s3) ** 2
-    p1 = v1 / 3.0 - 7.0 / 6.0 * v2 + 11.0 / 6.0 * v3
-    p2 = -v2 / 6.0 + 5.0 / 6.0 * v3 + v4 / 3.0
-    p3 = v3 / 3.0 + 5.0 / 6.0 * v4 - v5 / 6.0
-    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
-
-
-def _weno5_partials(v1, v2, v3, v4, v5):
-    """``_weno5`` and its five partial derivatives, in closed form:
-    ``sum_i q_i (dp_i - 2 (p_i - weno) ds_i / (eps + s_i))`` with ``q_i = a_i / sum a``."""
+def _weno5_terms(v1, v2, v3, v4, v5):
+    """The Jiang-Peng WENO5 combination of five consecutive first differences, and its terms per
+    candidate stencil i: ``A_i, B_i`` (its smoothness indicator is ``s_i = 13/12 A_i^2 + 1/4
+    B_i^2``), ``s_i``, the weight ``a_i = c_i / (eps + s_i)^2``, the value ``p_i``, and ``sum a``."""
     A1, B1 = v1 - 2 * v2 + v3, v1 - 4 * v2 + 3 * v3
     A2, B2 = v2 - 2 * v3 + v4, v2 - v4
     A3, B3 = v3 - 2 * v4 + v5, 3 * v3 - 4 * v4 + v5
@@ -85,6 +72,20 @@ def _weno5_partials(v1, v2, v3, v4, v5):
     p3 = v3 / 3.0 + 5.0 / 6.0 * v4 - v5 / 6.0
     total = a1 + a2 + a3
     weno = (a1 * p1 + a2 * p2 + a3 * p3) / total
+    return weno, (A1, A2, A3), (B1, B2, B3), (s1, s2, s3), (a1, a2, a3), (p1, p2, p3), total
+
+
+def _weno5(v1, v2, v3, v4, v5):
+    """Jiang-Peng WENO5 combination of five consecutive first differences."""
+    return _weno5_terms(v1, v2, v3, v4, v5)[0]
+
+
+def _weno5_partials(v1, v2, v3, v4, v5):
+    """``_weno5`` and its five partial derivatives, in closed form:
+    ``sum_i q_i (dp_i - 2 (p_i - weno) ds_i / (eps + s_i))`` with ``q_i = a_i / sum a``."""
+    weno, (A1, A2, A3), (B1, B2, B3), (s1, s2, s3), (a1, a2, a3), (p1, p2, p3), total = _weno5_terms(
+        v1, v2, v3, v4, v5
+    )
     q1, q2, q3 = a1 / total, a2 / total, a3 / total
     # d s_i = e_i d A_i + f_i d B_i; d weno = sum_i q_i d p_i + r_i d s_i
     e1, e2, e3 = 13.0 / 6.0 * A1, 13.0 / 6.0 * A2, 13.0 / 6.0 * A3
