@@ -130,7 +130,7 @@ def _weno_pair_jvp(axis, n, primals, tangents):
     for ks in (_MINUS, _PLUS):
         value, partials = _weno5_partials(*[v[k] for k in ks])
         out.append(value)
-        tan.append(sum(g * dv[k] for g, k in zip(partials, ks)))
+        tan.append(functools.reduce(jnp.add, [g * dv[k] for g, k in zip(partials, ks)]))
     return tuple(out), tuple(tan)
 
 
