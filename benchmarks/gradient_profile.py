@@ -14,6 +14,13 @@ Cases:
   and the Params.
 * ``residuals``: the number and size of the intermediates that reverse mode keeps for one step
   (``jax.ad_checkpoint``'s saved residuals), of the 2D flume and of a 3D flume at 32^3.
+* ``parts``: which part of the flume's gradient costs what, ``--steps`` steps at ``scale`` 1, the
+  forward run, ``jax.grad`` and ``jax.jacfwd`` (with respect to erosion k and tau_c) of three
+  losses timed in interleaved rounds: ``flume`` (the whole rollout, checkpoint ``"none"``),
+  ``flume_no_fluid_gradient`` (the same rollout with the velocity that erosion reads held out of
+  differentiation, so that the fluid's derivatives drop out and only the surfaces' remain; its
+  derivative is not the true one) and ``surfaces`` (the level set alone: erosion speed,
+  level-set advection and reinitialisation on the developed flow of 20 steps, held fixed).
 
 Usage::
 
@@ -37,7 +44,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from common import load_avg, log, machine
 
-CASES = ("rollout", "step", "residuals")
+CASES = ("rollout", "step", "residuals", "parts")
 
 
 def _jax():
@@ -177,10 +184,88 @@ def residuals(ndim: int) -> dict:
     }
 
 
+def parts(steps: int, rounds: int = 9) -> dict:
+    jax = _jax()
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import jaxerode as je
+    from common import interleaved
+    from jaxerode import bodies as solid
+    from jaxerode import world
+    from jaxerode.phenomena import erosion as erosion_law
+
+    scene, dt = _flume(1, steps)
+    params, cfg = scene.params, scene.config
+    state = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(dt))
+    flow = jax.block_until_ready(jax.jit(lambda s: je.rollout(s, params, cfg, 20))(state))
+    g, bcs, settings = cfg.grid, cfg.boundaries, cfg.bodies
+
+    def scaled(x):
+        return eqx.tree_at(
+            lambda p: (p.erosion.k, p.erosion.tau_c),
+            params,
+            (params.erosion.k * x[0], params.erosion.tau_c * x[1]),
+        )
+
+    def flume(x):
+        out = je.rollout(state, scaled(x), cfg, steps, checkpoint="none")
+        return jnp.sum(out.bodies.phi**2)
+
+    def surfaces(x):
+        p = scaled(x)
+
+        def one(b, i):
+            speed = erosion_law.erosion_speed(b, flow.u, g, bcs, p.erosion, cfg.erosion)
+            b, _ = solid.advance_surfaces(b, speed, dt, settings)
+            b = jax.lax.cond(
+                (i + 1) % settings.reinit_every == 0,
+                lambda b: solid.reinitialise(b, settings.reinit_iterations, settings.scheme),
+                lambda b: b,
+                b,
+            )
+            return b, None
+
+        b, _ = jax.lax.scan(one, flow.bodies, jnp.arange(steps))
+        return jnp.sum(b.phi**2)
+
+    x = jnp.ones(2)
+    calls, grads = {}, {}
+    # The ablation swaps the erosion law that world.step looks up while the losses are traced
+    # (here, at their first call); jax.clear_caches keeps the other losses' traces apart.
+    original = world.erosion_law.erosion_speed
+
+    def no_fluid_speed(bodies, u, *args):
+        return original(bodies, jax.lax.stop_gradient(u), *args)
+
+    for name, loss in (("flume", flume), ("flume_no_fluid_gradient", flume), ("surfaces", surfaces)):
+        jax.clear_caches()
+        world.erosion_law.erosion_speed = no_fluid_speed if name == "flume_no_fluid_gradient" else original
+        try:
+            for mode, fn in (("forward", loss), ("rev", jax.grad(loss)), ("jacfwd", jax.jacfwd(loss))):
+                jitted = jax.jit(lambda x, fn=fn: fn(x))
+                value = jax.block_until_ready(jitted(x))
+                if mode == "rev":  # that the ablation took: its gradient differs from the flume's
+                    grads[name] = [float(v) for v in value]
+                calls[f"{name}_{mode}"] = functools.partial(lambda f: jax.block_until_ready(f(x)), jitted)
+        finally:
+            world.erosion_law.erosion_speed = original
+    times = interleaved(calls, rounds)
+    out = {"grid": list(cfg.grid.shape), "steps": steps, "rounds": rounds}
+    out.update({f"grad_{name}": value for name, value in grads.items()})
+    for key, ms in times.items():
+        out[f"ms_{key}"] = round(statistics.median(ms), 2)
+        out[f"ms_{key}_min"] = round(min(ms), 2)
+    for name in ("flume", "flume_no_fluid_gradient", "surfaces"):
+        for mode in ("rev", "jacfwd"):
+            out[f"{name}_{mode}_over_forward"] = round(out[f"ms_{name}_{mode}"] / out[f"ms_{name}_forward"], 2)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {', '.join(CASES)}")
-    ap.add_argument("--steps", type=int, default=49, help="rollout steps of the rollout case")
+    ap.add_argument("--steps", type=int, default=49, help="rollout steps of the rollout and parts cases")
     ap.add_argument("--scales", default="1,4", help="flume sizes (multiples of 32x16)")
     ap.add_argument("--modes", default="chunk,step", help="rollout checkpoint modes")
     args = ap.parse_args(argv)
@@ -198,6 +283,8 @@ def main(argv=None) -> int:
             jobs += [(case, functools.partial(step_cost, s)) for s in scales]
         elif case == "residuals":
             jobs += [(case, functools.partial(residuals, d)) for d in (2, 3)]
+        elif case == "parts":
+            jobs.append((case, functools.partial(parts, args.steps)))
         else:
             ap.error(f"unknown case {case!r}; cases: {', '.join(CASES)}")
     for case, job in jobs:
