@@ -258,7 +258,9 @@ def parts(steps: int, rounds: int = 9) -> dict:
         out[f"ms_{key}_min"] = round(min(ms), 2)
     for name in ("flume", "flume_no_fluid_gradient", "surfaces"):
         for mode in ("rev", "jacfwd"):
-            out[f"{name}_{mode}_over_forward"] = round(out[f"ms_{name}_{mode}"] / out[f"ms_{name}_forward"], 2)
+            out[f"{name}_{mode}_over_forward"] = round(
+                out[f"ms_{name}_{mode}"] / out[f"ms_{name}_forward"], 2
+            )
     return out
 
 
