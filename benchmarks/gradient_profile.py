@@ -14,17 +14,18 @@ Cases:
   and the Params.
 * ``residuals``: the number and size of the intermediates that reverse mode keeps for one step
   (``jax.ad_checkpoint``'s saved residuals), of the 2D flume and of a 3D flume at 32^3.
-* ``parts``: which part of the flume's gradient costs what, ``--steps`` steps at ``scale`` 1, the
-  forward run, ``jax.grad`` and ``jax.jacfwd`` (with respect to erosion k and tau_c) of three
-  losses timed in interleaved rounds: ``flume`` (the whole rollout, checkpoint ``"none"``),
-  ``flume_no_fluid_gradient`` (the same rollout with the velocity that erosion reads held out of
-  differentiation, so that the fluid's derivatives drop out and only the surfaces' remain; its
-  derivative is not the true one) and ``surfaces`` (the level set alone: erosion speed,
-  level-set advection and reinitialisation on the developed flow of 20 steps, held fixed).
+* ``parts``: which part of the flume's gradient costs what, ``--steps`` steps at ``scale`` 1: the
+  forward run, ``jax.grad`` and ``jax.jacfwd`` (with respect to factors on erosion k and tau_c)
+  of three losses, timed in interleaved rounds. ``flume`` is the whole rollout (checkpoint
+  ``"none"``); ``flume_no_fluid_gradient`` the same rollout with the velocity that erosion reads
+  held out of differentiation, so that no cotangent or tangent reaches the fluid (its derivative
+  is not the true one); ``surfaces`` the level set alone (erosion speed, level-set advection and
+  reinitialisation) on the developed flow of 20 steps, held fixed. ``hlo_ops_*`` count the
+  compiled gradients' instructions.
 
 Usage::
 
-    python benchmarks/gradient_profile.py            # all cases (about 5 minutes on 2 cores)
+    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts 3 to 5 more)
     python benchmarks/gradient_profile.py --cases residuals
 """
 
@@ -230,9 +231,11 @@ def parts(steps: int, rounds: int = 9) -> dict:
         return jnp.sum(b.phi**2)
 
     x = jnp.ones(2)
-    calls, grads = {}, {}
-    # The ablation swaps the erosion law that world.step looks up while the losses are traced
-    # (here, at their first call); jax.clear_caches keeps the other losses' traces apart.
+    compiled = {}
+    # The ablation swaps the erosion law that world.step looks up while the losses are traced;
+    # jax.clear_caches keeps each loss's traces apart. Each program is compiled ahead of time:
+    # a jitted function would trace again after the next clear_caches, with whatever law is then
+    # in place (an earlier draft timed the flume twice so).
     original = world.erosion_law.erosion_speed
 
     def no_fluid_speed(bodies, u, *args):
@@ -243,16 +246,17 @@ def parts(steps: int, rounds: int = 9) -> dict:
         world.erosion_law.erosion_speed = no_fluid_speed if name == "flume_no_fluid_gradient" else original
         try:
             for mode, fn in (("forward", loss), ("rev", jax.grad(loss)), ("jacfwd", jax.jacfwd(loss))):
-                jitted = jax.jit(lambda x, fn=fn: fn(x))
-                value = jax.block_until_ready(jitted(x))
-                if mode == "rev":  # that the ablation took: its gradient differs from the flume's
-                    grads[name] = [float(v) for v in value]
-                calls[f"{name}_{mode}"] = functools.partial(lambda f: jax.block_until_ready(f(x)), jitted)
+                compiled[f"{name}_{mode}"] = jax.jit(fn).lower(x).compile()
+                jax.block_until_ready(compiled[f"{name}_{mode}"](x))
         finally:
             world.erosion_law.erosion_speed = original
+    calls = {key: functools.partial(lambda f: jax.block_until_ready(f(x)), f) for key, f in compiled.items()}
     times = interleaved(calls, rounds)
     out = {"grid": list(cfg.grid.shape), "steps": steps, "rounds": rounds}
-    out.update({f"grad_{name}": value for name, value in grads.items()})
+    # from the programs timed: that the ablation took, its gradient differs from the flume's
+    for name in ("flume", "flume_no_fluid_gradient", "surfaces"):
+        out[f"grad_{name}"] = [float(v) for v in compiled[f"{name}_rev"](x)]
+        out[f"hlo_ops_{name}_rev"] = compiled[f"{name}_rev"].as_text().count(" = ")
     for key, ms in times.items():
         out[f"ms_{key}"] = round(statistics.median(ms), 2)
         out[f"ms_{key}_min"] = round(min(ms), 2)
