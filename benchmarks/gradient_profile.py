@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import statistics
 import sys
@@ -43,7 +42,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-from common import load_avg, log, machine
+from common import emit, load_avg, log, machine
 
 CASES = ("rollout", "step", "residuals", "parts")
 
@@ -299,8 +298,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         row.update(job())
         row["case_wall_s"] = round(time.perf_counter() - t0, 1)
-        row["machine"] = info
-        print(json.dumps(row), flush=True)
+        emit(row, info)
     return 0
 
 
