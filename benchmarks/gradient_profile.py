@@ -19,9 +19,17 @@ Cases:
   of three losses, timed in interleaved rounds. ``flume`` is the whole rollout (checkpoint
   ``"none"``); ``flume_no_fluid_gradient`` the same rollout with the velocity that erosion reads
   held out of differentiation, so that no cotangent or tangent reaches the fluid (its derivative
-  is not the true one); ``surfaces`` the level set alone (erosion speed, level-set advection and
-  reinitialisation) on the developed flow of 20 steps, held fixed. ``hlo_ops_*`` count the
-  compiled gradients' instructions.
+  is not the true one); ``flume_no_solve_gradient`` the same with the pressure correction held out
+  (no tangent or adjoint pressure solve, and nothing upstream that only feeds one);
+  ``flume_batched_solves`` the true derivative with ``pcg.BATCH_SEQUENTIALLY`` off, so that
+  ``jax.jacfwd``'s two tangent solves run as one batched loop (as before 2026-12-21);
+  ``surfaces`` the level set alone (erosion speed, level-set advection and reinitialisation) on
+  the developed flow of 20 steps, held fixed. ``hlo_ops_*`` count the compiled gradients'
+  instructions.
+* ``projection``: the flume's pressure solve alone (``pcg.solve_spd`` with its V-cycle, on the
+  fractions after 20 steps) at ``scale`` 1 and 4, for 1, 2, 4 and 8 right-hand sides under
+  ``jax.vmap``: run one after another (``pcg.BATCH_SEQUENTIALLY``, the CPU default) and as one
+  batched loop, in interleaved rounds (``ms_{sequential,batched}_{n}``).
 
 Usage::
 
@@ -44,7 +52,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from common import emit, load_avg, log, machine
 
-CASES = ("rollout", "step", "residuals", "parts")
+CASES = ("rollout", "step", "residuals", "parts", "projection")
 
 
 def _jax():
@@ -193,6 +201,7 @@ def parts(steps: int, rounds: int = 9) -> dict:
     from common import interleaved
     from jaxerode import bodies as solid
     from jaxerode import world
+    from jaxerode.fluid import pcg, pressure
     from jaxerode.phenomena import erosion as erosion_law
 
     scene, dt = _flume(1, steps)
@@ -231,39 +240,119 @@ def parts(steps: int, rounds: int = 9) -> dict:
 
     x = jnp.ones(2)
     compiled = {}
-    # The ablation swaps the erosion law that world.step looks up while the losses are traced;
+    # The ablations swap what world.step and the projection look up while the losses are traced;
     # jax.clear_caches keeps each loss's traces apart. Each program is compiled ahead of time:
-    # a jitted function would trace again after the next clear_caches, with whatever law is then
-    # in place (an earlier draft timed the flume twice so).
-    original = world.erosion_law.erosion_speed
+    # a jitted function would trace again after the next clear_caches, with whatever is then in
+    # place (an earlier draft timed the flume twice so).
+    original_speed, original_solve = world.erosion_law.erosion_speed, pressure.solve_spd
 
     def no_fluid_speed(bodies, u, *args):
-        return original(bodies, jax.lax.stop_gradient(u), *args)
+        return original_speed(bodies, jax.lax.stop_gradient(u), *args)
 
-    for name, loss in (("flume", flume), ("flume_no_fluid_gradient", flume), ("surfaces", surfaces)):
+    def no_solve_gradient(*args, **kwargs):
+        y, stats = original_solve(*args, **kwargs)
+        return jax.lax.stop_gradient(y), stats
+
+    losses = {
+        "flume": flume,
+        "flume_no_fluid_gradient": flume,
+        "flume_no_solve_gradient": flume,
+        "flume_batched_solves": flume,
+        "surfaces": surfaces,
+    }
+    for name, loss in losses.items():
         jax.clear_caches()
-        world.erosion_law.erosion_speed = no_fluid_speed if name == "flume_no_fluid_gradient" else original
+        if name == "flume_no_fluid_gradient":
+            world.erosion_law.erosion_speed = no_fluid_speed
+        if name == "flume_no_solve_gradient":
+            pressure.solve_spd = no_solve_gradient
+        pcg.BATCH_SEQUENTIALLY = name != "flume_batched_solves"
         try:
             for mode, fn in (("forward", loss), ("rev", jax.grad(loss)), ("jacfwd", jax.jacfwd(loss))):
                 compiled[f"{name}_{mode}"] = jax.jit(fn).lower(x).compile()
                 jax.block_until_ready(compiled[f"{name}_{mode}"](x))
         finally:
-            world.erosion_law.erosion_speed = original
+            world.erosion_law.erosion_speed, pressure.solve_spd = original_speed, original_solve
+            pcg.BATCH_SEQUENTIALLY = True
     calls = {key: functools.partial(lambda f: jax.block_until_ready(f(x)), f) for key, f in compiled.items()}
     times = interleaved(calls, rounds)
     out = {"grid": list(cfg.grid.shape), "steps": steps, "rounds": rounds}
     # from the programs timed: that the ablation took, its gradient differs from the flume's
-    for name in ("flume", "flume_no_fluid_gradient", "surfaces"):
+    for name in losses:
         out[f"grad_{name}"] = [float(v) for v in compiled[f"{name}_rev"](x)]
         out[f"hlo_ops_{name}_rev"] = compiled[f"{name}_rev"].as_text().count(" = ")
     for key, ms in times.items():
         out[f"ms_{key}"] = round(statistics.median(ms), 2)
         out[f"ms_{key}_min"] = round(min(ms), 2)
-    for name in ("flume", "flume_no_fluid_gradient", "surfaces"):
+    for name in losses:
         for mode in ("rev", "jacfwd"):
             out[f"{name}_{mode}_over_forward"] = round(
                 out[f"ms_{name}_{mode}"] / out[f"ms_{name}_forward"], 2
             )
+    return out
+
+
+def projection(scale: int, rounds: int = 15) -> dict:
+    jax = _jax()
+    import equinox as eqx
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxerode as je
+    from common import interleaved
+    from jaxerode import world
+    from jaxerode.fluid import multigrid, pcg, pressure
+
+    scene, dt = _flume(scale, 20)
+    cfg, params = scene.config, scene.params
+    state = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(dt))
+    state = jax.block_until_ready(jax.jit(lambda s: je.rollout(s, params, cfg, 20))(state))
+    g, bcs = cfg.grid, cfg.boundaries
+    solid_phi, _ = world.obstacle_fields(cfg, state.t, state.pressure.dtype, state.bodies)
+    fractions = pressure.fluid_fractions(g, bcs, solid_phi, state.pressure.dtype)
+    weights = pressure.face_weights(g, bcs, fractions)
+    rtol, max_steps = cfg.pressure.rtol, cfg.pressure.max_iterations
+
+    def solve(weights, b):
+        # project's solve: the V-cycle preconditioner and coefficients built in the program
+        stencil = multigrid.stencil_parts(g, weights, None, True)
+        apply, _, fluid, _ = stencil
+        precond = multigrid.vcycle_preconditioner(
+            g, bcs, weights, fluid, cfg.pressure.smoothing, keep_buffers=True, fine=stencil
+        )
+        y, stats = pcg.solve_spd(apply, b * fluid, rtol=rtol, max_steps=max_steps, preconditioner=precond)
+        return y, stats["num_steps"]
+
+    rng = np.random.default_rng(0)
+    compiled, inputs, steps = {}, {}, {}
+    for n in (1, 2, 4, 8):
+        b = jnp.asarray(rng.standard_normal((n, *g.shape)))
+        for mode in ("sequential", "batched"):
+            jax.clear_caches()
+            pcg.BATCH_SEQUENTIALLY = mode == "sequential"
+            try:
+                fn = jax.jit(jax.vmap(solve, in_axes=(None, 0))).lower(weights, b).compile()
+            finally:
+                pcg.BATCH_SEQUENTIALLY = True
+            y, k = fn(weights, b)
+            compiled[f"{mode}_{n}"], inputs[f"{mode}_{n}"] = fn, b
+            steps[f"{mode}_{n}"] = [int(v) for v in k]
+            if mode == "batched":
+                same = float(jnp.max(jnp.abs(y - compiled[f"sequential_{n}"](weights, b)[0])))
+                steps[f"max_abs_difference_{n}"] = same
+    calls = {
+        key: functools.partial(lambda f, b: jax.block_until_ready(f(weights, b)), f, inputs[key])
+        for key, f in compiled.items()
+    }
+    times = interleaved(calls, rounds)
+    out = {"grid": list(g.shape), "rounds": rounds, "rtol": rtol}
+    for key, ms in times.items():
+        out[f"ms_{key}"] = round(statistics.median(ms), 3)
+        out[f"ms_{key}_min"] = round(min(ms), 3)
+        out[f"iterations_{key}"] = steps[key]
+    for n in (1, 2, 4, 8):
+        out[f"batched_over_sequential_{n}"] = round(out[f"ms_batched_{n}"] / out[f"ms_sequential_{n}"], 2)
+        out[f"max_abs_difference_{n}"] = steps[f"max_abs_difference_{n}"]
     return out
 
 
@@ -290,6 +379,8 @@ def main(argv=None) -> int:
             jobs += [(case, functools.partial(residuals, d)) for d in (2, 3)]
         elif case == "parts":
             jobs.append((case, functools.partial(parts, args.steps)))
+        elif case == "projection":
+            jobs += [(case, functools.partial(projection, s)) for s in scales]
         else:
             ap.error(f"unknown case {case!r}; cases: {', '.join(CASES)}")
     for case, job in jobs:

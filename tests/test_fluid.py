@@ -248,3 +248,55 @@ def test_inflow_faces_stay_open_next_to_a_solid_elsewhere():
 def test_pressure_config_rejects_a_smoothing_count_below_one(smoothing):
     with pytest.raises(ValueError, match=r"PressureConfig\.smoothing must be an integer >= 1, got"):
         je.PressureConfig(smoothing=smoothing)
+
+
+def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
+    """A vmap of ``solve_spd`` (run one member after another on the CPU, ``pcg.BATCH_SEQUENTIALLY``)
+    gives each member's own solve, for a batch of right-hand sides and for a batch of operators;
+    and ``jax.jacfwd`` through the solve (its tangent solves batched) equals one ``jax.jvp`` per
+    tangent. A Dirichlet-bounded Poisson operator with varying face weights, float64."""
+    from jaxerode.fluid import multigrid
+    from jaxerode.fluid.pcg import solve_spd
+
+    g = je.Grid((12, 10), 0.1)
+    open_box = jnp.zeros(g.shape, bool).at[0].set(True)  # q = 0 on the first column: nonsingular
+
+    def weights_of(s):
+        # smooth, positive face weights that change with s
+        out = []
+        for a in range(g.ndim):
+            idx = jnp.indices(g.face_shape(a), dtype=jnp.float64)
+            out.append(1.0 + 0.5 * jnp.sin(s + idx[0] + 2.0 * idx[1]))
+        return tuple(out)
+
+    def solve(s, b):
+        apply, diag, keep = multigrid.stencil_operator(g, weights_of(s), open_box)
+        y, stats = solve_spd(apply, b * keep, rtol=1e-12, max_steps=400, preconditioner=lambda r: r / diag)
+        return y, stats["num_steps"]
+
+    bs = jax.random.normal(jax.random.PRNGKey(3), (3,) + g.shape, jnp.float64)
+    ss = jnp.asarray([0.0, 0.7, 1.9])
+    one = jax.jit(solve)
+    shared = jax.jit(jax.vmap(solve, in_axes=(None, 0)))(ss[1], bs)
+    both = jax.jit(jax.vmap(solve))(ss, bs)
+    for i in range(3):
+        y_shared, n_shared = one(ss[1], bs[i])
+        y_both, n_both = one(ss[i], bs[i])
+        assert int(n_both) > 3  # a real iteration, not a trivial solve
+        np.testing.assert_allclose(
+            shared[0][i], y_shared, rtol=0, atol=1e-12 * float(jnp.abs(y_shared).max())
+        )
+        np.testing.assert_allclose(both[0][i], y_both, rtol=0, atol=1e-12 * float(jnp.abs(y_both).max()))
+        assert int(shared[1][i]) == int(n_shared) and int(both[1][i]) == int(n_both)
+
+    # forward mode: the operator (through s) and the right-hand side (through c) carry tangents
+    def f(theta):
+        y, _ = solve(theta[0], bs[0] * (1.0 + theta[1]))
+        return y
+
+    theta = jnp.asarray([0.4, 0.2])
+    jac = jax.jit(jax.jacfwd(f))(theta)
+    for j in range(2):
+        tangent = jnp.zeros(2).at[j].set(1.0)
+        _, want = jax.jit(lambda t: jax.jvp(f, (theta,), (t,)))(tangent)
+        np.testing.assert_allclose(jac[..., j], want, rtol=0, atol=1e-10 * float(jnp.abs(want).max()))

@@ -10,6 +10,7 @@ of a solve are further solves, never a derivative of the iterations.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import equinox as eqx
@@ -18,8 +19,13 @@ import jax.numpy as jnp
 import lineax as lx
 from jax import lax
 
-# Safety factor of the attainable-accuracy floor (see PCG.compute).
+# Safety factor of the attainable-accuracy floor (see _iterate).
 ATTAINABLE = 1.0
+# On the CPU a vmapped solve (jax.jacfwd's tangent solves, a batch of scenes) runs its right-hand
+# sides one after another instead of as one batched loop: on the 2-core host the flume's pressure
+# solve took 1.3 to 1.6 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.9 to 2
+# times at 128x64 (benchmarks/gradient_profile.py --cases projection). Read when a solve is traced.
+BATCH_SEQUENTIALLY = True
 
 
 def _dot(a, b):
@@ -46,68 +52,16 @@ class PCG(lx.AbstractLinearSolver):
         return operator
 
     def compute(self, state, vector, options: dict[str, Any]):
-        operator = state
-        b = vector
         precond = options.get("preconditioner")
-        apply_m = (lambda r: r) if precond is None else precond.mv
-        y0 = options.get("y0", jnp.zeros_like(b))
-        bnorm = jnp.sqrt(_dot(b, b))
-        tol = jnp.maximum(self.rtol * bnorm, options.get("atol", self.atol))
-        # Attainable accuracy: the computed b - A y carries a roundoff of about eps ||A|| ||y||,
-        # so a tolerance below that can never be confirmed (with a warm start ||y|| can dwarf ||b||).
-        anorm = options.get("anorm")
-        eps = jnp.finfo(b.dtype).eps
-
-        def threshold(yy):
-            if anorm is None:
-                return tol
-            return jnp.maximum(tol, ATTAINABLE * eps * (anorm * jnp.sqrt(yy) + bnorm))
-
-        def norms(y, r):
-            # ||y|| only feeds the attainable-accuracy floor; each is computed once per step and
-            # carried to the loop's test.
-            return _dot(r, r), (jnp.zeros((), b.dtype) if anorm is None else _dot(y, y))
-
-        r0 = b - operator.mv(y0)
-        z0 = apply_m(r0)
-        gamma0 = _dot(r0, z0)
-
-        def cond(carry):
-            _, _, _, gamma, rr, yy, k = carry
-            return (jnp.sqrt(rr) > threshold(yy)) & (k < self.max_steps) & (gamma > 0)
-
-        def body(carry):
-            y, r, p, gamma, _, _, k = carry
-            ap = operator.mv(p)
-            alpha = gamma / _dot(p, ap)
-            y = y + alpha * p
-            r = r - alpha * ap
-            rr, yy = norms(y, r)
-            # The recurrence drifts from the true residual in float32: recompute it every 25
-            # steps, and whenever the recurrence claims convergence, so that the stopping test
-            # (and the reported residual) is the true one.
-            refresh = ((k + 1) % 25 == 0) | (jnp.sqrt(rr) <= threshold(yy))
-
-            def true_residual():
-                res = b - operator.mv(y)
-                return res, _dot(res, res)
-
-            r, rr = lax.cond(refresh, true_residual, lambda: (r, rr))
-            z = apply_m(r)
-            gamma_new = _dot(r, z)
-            p = z + (gamma_new / gamma) * p
-            return y, r, p, gamma_new, rr, yy, k + 1
-
-        carry = (y0, r0, z0, gamma0, *norms(y0, r0), jnp.asarray(0))
-        y, _, _, _, _, _, k = lax.while_loop(cond, body, carry)
-        y = jnp.where(bnorm > 0, y, jnp.zeros_like(y))
-        res = b - operator.mv(y)
-        rel = jnp.sqrt(_dot(res, res)) / jnp.where(bnorm > 0, bnorm, 1.0)
-        result = lx.RESULTS.where(
-            (k >= self.max_steps) & (jnp.sqrt(_dot(res, res)) > threshold(_dot(y, y))),
-            lx.RESULTS.max_steps_reached,
-            lx.RESULTS.successful,
-        )
+        y0 = options.get("y0", jnp.zeros_like(vector))
+        # Every array the iteration reads is an explicit argument, so that a vmap of the solve can
+        # be taken apart (``_iterate``): sequential_vmap may not close over batched values.
+        dyn, static = eqx.partition((state, precond, options.get("atol"), options.get("anorm")), eqx.is_array)
+        iterate = functools.partial(_iterate, static, self.rtol, self.atol, self.max_steps)
+        if BATCH_SEQUENTIALLY and jax.default_backend() == "cpu":
+            iterate = jax.custom_batching.sequential_vmap(iterate)
+        y, k, rel, capped = iterate(dyn, vector, y0)
+        result = lx.RESULTS.where(capped, lx.RESULTS.max_steps_reached, lx.RESULTS.successful)
         return y, result, {"num_steps": k, "residual": rel}
 
     def transpose(self, state, options):
@@ -124,6 +78,66 @@ class PCG(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return True
+
+
+def _iterate(static, rtol, atol_default, max_steps, dyn, b, y0):
+    """PCG from ``y0`` on ``A y = b`` (``PCG.compute``'s loop): returns ``(y, steps, relative true
+    residual, whether it stopped at max_steps short of the tolerance)``."""
+    operator, precond, atol, anorm = eqx.combine(dyn, static)
+    apply_m = (lambda r: r) if precond is None else precond.mv
+    bnorm = jnp.sqrt(_dot(b, b))
+    tol = jnp.maximum(rtol * bnorm, atol_default if atol is None else atol)
+    # Attainable accuracy: the computed b - A y carries a roundoff of about eps ||A|| ||y||,
+    # so a tolerance below that can never be confirmed (with a warm start ||y|| can dwarf ||b||).
+    eps = jnp.finfo(b.dtype).eps
+
+    def threshold(yy):
+        if anorm is None:
+            return tol
+        return jnp.maximum(tol, ATTAINABLE * eps * (anorm * jnp.sqrt(yy) + bnorm))
+
+    def norms(y, r):
+        # ||y|| only feeds the attainable-accuracy floor; each is computed once per step and
+        # carried to the loop's test.
+        return _dot(r, r), (jnp.zeros((), b.dtype) if anorm is None else _dot(y, y))
+
+    r0 = b - operator.mv(y0)
+    z0 = apply_m(r0)
+    gamma0 = _dot(r0, z0)
+
+    def cond(carry):
+        _, _, _, gamma, rr, yy, k = carry
+        return (jnp.sqrt(rr) > threshold(yy)) & (k < max_steps) & (gamma > 0)
+
+    def body(carry):
+        y, r, p, gamma, _, _, k = carry
+        ap = operator.mv(p)
+        alpha = gamma / _dot(p, ap)
+        y = y + alpha * p
+        r = r - alpha * ap
+        rr, yy = norms(y, r)
+        # The recurrence drifts from the true residual in float32: recompute it every 25
+        # steps, and whenever the recurrence claims convergence, so that the stopping test
+        # (and the reported residual) is the true one.
+        refresh = ((k + 1) % 25 == 0) | (jnp.sqrt(rr) <= threshold(yy))
+
+        def true_residual():
+            res = b - operator.mv(y)
+            return res, _dot(res, res)
+
+        r, rr = lax.cond(refresh, true_residual, lambda: (r, rr))
+        z = apply_m(r)
+        gamma_new = _dot(r, z)
+        p = z + (gamma_new / gamma) * p
+        return y, r, p, gamma_new, rr, yy, k + 1
+
+    carry = (y0, r0, z0, gamma0, *norms(y0, r0), jnp.asarray(0))
+    y, _, _, _, _, _, k = lax.while_loop(cond, body, carry)
+    y = jnp.where(bnorm > 0, y, jnp.zeros_like(y))
+    res = b - operator.mv(y)
+    rel = jnp.sqrt(_dot(res, res)) / jnp.where(bnorm > 0, bnorm, 1.0)
+    capped = (k >= max_steps) & (jnp.sqrt(_dot(res, res)) > threshold(_dot(y, y)))
+    return y, k, rel, capped
 
 
 def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=None, anorm=None):
