@@ -23,8 +23,8 @@ from jax import lax
 ATTAINABLE = 1.0
 # On the CPU a vmapped solve (jax.jacfwd's tangent solves, a batch of scenes) runs its right-hand
 # sides one after another instead of as one batched loop: on the 2-core host the flume's pressure
-# solve took 1.3 to 1.6 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.9 to 2
-# times at 128x64 (benchmarks/gradient_profile.py --cases projection). Read when a solve is traced.
+# solve took 1.35 to 1.56 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.8 to
+# 2.1 times at 128x64 (benchmarks/gradient_profile.py --cases projection). Read when a solve is traced.
 BATCH_SEQUENTIALLY = True
 
 
