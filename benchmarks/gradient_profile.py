@@ -33,7 +33,7 @@ Cases:
 
 Usage::
 
-    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts 3 to 5 more)
+    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 2)
     python benchmarks/gradient_profile.py --cases residuals
 """
 
@@ -280,6 +280,7 @@ def parts(steps: int, rounds: int = 9) -> dict:
     # from the programs timed: that the ablation took, its gradient differs from the flume's
     for name in losses:
         out[f"grad_{name}"] = [float(v) for v in compiled[f"{name}_rev"](x)]
+        out[f"jacfwd_{name}"] = [float(v) for v in compiled[f"{name}_jacfwd"](x)]
         out[f"hlo_ops_{name}_rev"] = compiled[f"{name}_rev"].as_text().count(" = ")
     for key, ms in times.items():
         out[f"ms_{key}"] = round(statistics.median(ms), 2)
@@ -314,7 +315,8 @@ def projection(scale: int, rounds: int = 15) -> dict:
     rtol, max_steps = cfg.pressure.rtol, cfg.pressure.max_iterations
 
     def solve(weights, b):
-        # project's solve: the V-cycle preconditioner and coefficients built in the program
+        # project's solver and V-cycle, its coefficients built in the program; without project's
+        # absolute floors (atol, anorm), which a random right-hand side does not reach
         stencil = multigrid.stencil_parts(g, weights, None, True)
         apply, _, fluid, _ = stencil
         precond = multigrid.vcycle_preconditioner(

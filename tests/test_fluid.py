@@ -251,10 +251,12 @@ def test_pressure_config_rejects_a_smoothing_count_below_one(smoothing):
 
 
 def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
-    """A vmap of ``solve_spd`` (run one member after another on the CPU, ``pcg.BATCH_SEQUENTIALLY``)
-    gives each member's own solve, for a batch of right-hand sides and for a batch of operators;
-    and ``jax.jacfwd`` through the solve (its tangent solves batched) equals one ``jax.jvp`` per
-    tangent. A Dirichlet-bounded Poisson operator with varying face weights, float64."""
+    """A vmap of ``solve_spd`` (run one member after another on the CPU, ``pcg.BATCH_SEQUENTIALLY``:
+    its compiled program nests the solve's loop in the map's) gives each member's own solve, for a
+    batch of right-hand sides and for a batch of operators; ``jax.jacfwd`` through the solve (its
+    tangent solves batched) equals one ``jax.jvp`` per tangent, and a vmap over operators of that
+    ``jax.jacfwd`` (nested batches) each member's own. A Dirichlet-bounded Poisson operator with
+    varying face weights, float64."""
     from jaxerode.fluid import multigrid
     from jaxerode.fluid.pcg import solve_spd
 
@@ -279,6 +281,8 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
     one = jax.jit(solve)
     shared = jax.jit(jax.vmap(solve, in_axes=(None, 0)))(ss[1], bs)
     both = jax.jit(jax.vmap(solve))(ss, bs)
+    loops = jax.jit(jax.vmap(solve)).lower(ss, bs).as_text().count("stablehlo.while")
+    assert loops == (2 if jax.default_backend() == "cpu" else 1), loops  # the map's and the solve's
     for i in range(3):
         y_shared, n_shared = one(ss[1], bs[i])
         y_both, n_both = one(ss[i], bs[i])
@@ -289,9 +293,10 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
         np.testing.assert_allclose(both[0][i], y_both, rtol=0, atol=1e-12 * float(jnp.abs(y_both).max()))
         assert int(shared[1][i]) == int(n_shared) and int(both[1][i]) == int(n_both)
 
-    # forward mode: the operator (through s) and the right-hand side (through c) carry tangents
-    def f(theta):
-        y, _ = solve(theta[0], bs[0] * (1.0 + theta[1]))
+    # forward mode: the operator (through theta[0]) and the right-hand side (through theta[1])
+    # carry tangents
+    def f(theta, b=bs[0]):
+        y, _ = solve(theta[0], b * (1.0 + theta[1]))
         return y
 
     theta = jnp.asarray([0.4, 0.2])
@@ -300,3 +305,8 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
         tangent = jnp.zeros(2).at[j].set(1.0)
         _, want = jax.jit(lambda t: jax.jvp(f, (theta,), (t,)))(tangent)
         np.testing.assert_allclose(jac[..., j], want, rtol=0, atol=1e-10 * float(jnp.abs(want).max()))
+    thetas = jnp.stack([theta, 2.0 * theta, -theta])
+    nested = jax.jit(jax.vmap(jax.jacfwd(f)))(thetas, bs)
+    for i in range(3):
+        want = jax.jit(jax.jacfwd(f))(thetas[i], bs[i])
+        np.testing.assert_allclose(nested[i], want, rtol=0, atol=1e-10 * float(jnp.abs(want).max()))

@@ -24,7 +24,9 @@ ATTAINABLE = 1.0
 # On the CPU a vmapped solve (jax.jacfwd's tangent solves, a batch of scenes) runs its right-hand
 # sides one after another instead of as one batched loop: on the 2-core host the flume's pressure
 # solve took 1.35 to 1.56 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.8 to
-# 2.1 times at 128x64 (benchmarks/gradient_profile.py --cases projection). Read when a solve is traced.
+# 2.1 times at 128x64 (benchmarks/gradient_profile.py --cases projection). Other backends keep the
+# batched loop (not measured there). Read when a vmapped solve is lowered, for the default backend:
+# jit keeps the program it compiled first, so set it before compiling (or jax.clear_caches()).
 BATCH_SEQUENTIALLY = True
 
 
@@ -52,12 +54,12 @@ class PCG(lx.AbstractLinearSolver):
         return operator
 
     def compute(self, state, vector, options: dict[str, Any]):
-        precond = options.get("preconditioner")
         y0 = options.get("y0", jnp.zeros_like(vector))
-        # Every array the iteration reads is an explicit argument, so that a vmap of the solve can
-        # be taken apart (``_iterate``): sequential_vmap may not close over batched values.
-        dyn, static = eqx.partition((state, precond, options.get("atol"), options.get("anorm")), eqx.is_array)
-        iterate = functools.partial(_iterate, static, self.rtol, self.atol, self.max_steps)
+        # Every array the iteration reads, the solver's own fields included, is an explicit
+        # argument: sequential_vmap may not close over batched values.
+        parts = (self, state, options.get("preconditioner"), options.get("atol"), options.get("anorm"))
+        dyn, static = eqx.partition(parts, eqx.is_array)
+        iterate = functools.partial(_iterate, static)
         if BATCH_SEQUENTIALLY and jax.default_backend() == "cpu":
             iterate = jax.custom_batching.sequential_vmap(iterate)
         y, k, rel, capped = iterate(dyn, vector, y0)
@@ -80,13 +82,20 @@ class PCG(lx.AbstractLinearSolver):
         return True
 
 
-def _iterate(static, rtol, atol_default, max_steps, dyn, b, y0):
-    """PCG from ``y0`` on ``A y = b`` (``PCG.compute``'s loop): returns ``(y, steps, relative true
-    residual, whether it stopped at max_steps short of the tolerance)``."""
-    operator, precond, atol, anorm = eqx.combine(dyn, static)
+def _iterate(static, dyn, b, y0):
+    """PCG from ``y0`` on ``A y = b`` (``PCG.compute``'s loop).
+
+    ``eqx.combine(dyn, static)`` is ``(solver, operator, preconditioner, atol, anorm)``: ``dyn``
+    holds their arrays, ``static`` the rest. ``solver.rtol`` is relative to ``||b||``; ``atol``
+    (absolute, in the units of ``b``; ``solver.atol`` where None) and ``anorm`` as in ``PCG``.
+    Returns ``(y, steps, relative true residual, whether it stopped at max_steps short of the
+    tolerance)``.
+    """
+    solver, operator, precond, atol, anorm = eqx.combine(dyn, static)
+    rtol, max_steps = solver.rtol, solver.max_steps
     apply_m = (lambda r: r) if precond is None else precond.mv
     bnorm = jnp.sqrt(_dot(b, b))
-    tol = jnp.maximum(rtol * bnorm, atol_default if atol is None else atol)
+    tol = jnp.maximum(rtol * bnorm, solver.atol if atol is None else atol)
     # Attainable accuracy: the computed b - A y carries a roundoff of about eps ||A|| ||y||,
     # so a tolerance below that can never be confirmed (with a warm start ||y|| can dwarf ||b||).
     eps = jnp.finfo(b.dtype).eps
