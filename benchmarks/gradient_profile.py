@@ -29,7 +29,9 @@ Cases:
 * ``projection``: the flume's pressure solve alone (``pcg.solve_spd`` with its V-cycle, on the
   fractions after 20 steps) at ``scale`` 1 and 4, for 1, 2, 4 and 8 right-hand sides under
   ``jax.vmap``: run one after another (``pcg.BATCH_SEQUENTIALLY``, the CPU default) and as one
-  batched loop, in interleaved rounds (``ms_{sequential,batched}_{n}``).
+  batched loop, in interleaved rounds (``ms_{sequential,batched}_{n}``); and the same with an
+  operator per member (``ms_ops_*``, the weights scaled by 1 + 0.1 i, as a ``Joint``'s
+  experiments batch their operators).
 
 Usage::
 
@@ -327,23 +329,32 @@ def projection(scale: int, rounds: int = 15) -> dict:
 
     rng = np.random.default_rng(0)
     compiled, inputs, steps = {}, {}, {}
-    for n in (1, 2, 4, 8):
+    # "": one operator for every right-hand side (jax.jacfwd's tangent solves); "ops_": an operator
+    # per member (a Joint's experiments), here the weights scaled by 1 + 0.1 i
+    variants = [("", n) for n in (1, 2, 4, 8)] + [("ops_", n) for n in (2, 4, 8)]
+    for kind, n in variants:
         b = jnp.asarray(rng.standard_normal((n, *g.shape)))
+        if kind:
+            w = tuple(jnp.stack([wa * (1.0 + 0.1 * i) for i in range(n)]) for wa in weights)
+            axes = (0, 0)
+        else:
+            w, axes = weights, (None, 0)
         for mode in ("sequential", "batched"):
+            key = f"{kind}{mode}_{n}"
             jax.clear_caches()
             pcg.BATCH_SEQUENTIALLY = mode == "sequential"
             try:
-                fn = jax.jit(jax.vmap(solve, in_axes=(None, 0))).lower(weights, b).compile()
+                fn = jax.jit(jax.vmap(solve, in_axes=axes)).lower(w, b).compile()
             finally:
                 pcg.BATCH_SEQUENTIALLY = True
-            y, k = fn(weights, b)
-            compiled[f"{mode}_{n}"], inputs[f"{mode}_{n}"] = fn, b
-            steps[f"{mode}_{n}"] = [int(v) for v in k]
+            y, k = fn(w, b)
+            compiled[key], inputs[key] = fn, (w, b)
+            steps[key] = [int(v) for v in k]
             if mode == "batched":
-                same = float(jnp.max(jnp.abs(y - compiled[f"sequential_{n}"](weights, b)[0])))
-                steps[f"max_abs_difference_{n}"] = same
+                same = float(jnp.max(jnp.abs(y - compiled[f"{kind}sequential_{n}"](w, b)[0])))
+                steps[f"{kind}max_abs_difference_{n}"] = same
     calls = {
-        key: functools.partial(lambda f, b: jax.block_until_ready(f(weights, b)), f, inputs[key])
+        key: functools.partial(lambda f, args: jax.block_until_ready(f(*args)), f, inputs[key])
         for key, f in compiled.items()
     }
     times = interleaved(calls, rounds)
@@ -352,9 +363,11 @@ def projection(scale: int, rounds: int = 15) -> dict:
         out[f"ms_{key}"] = round(statistics.median(ms), 3)
         out[f"ms_{key}_min"] = round(min(ms), 3)
         out[f"iterations_{key}"] = steps[key]
-    for n in (1, 2, 4, 8):
-        out[f"batched_over_sequential_{n}"] = round(out[f"ms_batched_{n}"] / out[f"ms_sequential_{n}"], 2)
-        out[f"max_abs_difference_{n}"] = steps[f"max_abs_difference_{n}"]
+    for kind, n in variants:
+        out[f"{kind}batched_over_sequential_{n}"] = round(
+            out[f"ms_{kind}batched_{n}"] / out[f"ms_{kind}sequential_{n}"], 2
+        )
+        out[f"{kind}max_abs_difference_{n}"] = steps[f"{kind}max_abs_difference_{n}"]
     return out
 
 
