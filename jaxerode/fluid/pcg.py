@@ -23,8 +23,10 @@ from jax import lax
 ATTAINABLE = 1.0
 # On the CPU a vmapped solve (jax.jacfwd's tangent solves, a batch of scenes) runs its right-hand
 # sides one after another instead of as one batched loop: on the 2-core host the flume's pressure
-# solve took 1.35 to 1.56 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.8 to
-# 2.1 times at 128x64 (benchmarks/gradient_profile.py --cases projection). Other backends keep the
+# solve took 1.35 to 1.73 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.5 to
+# 2.1 times at 128x64 (benchmarks/gradient_profile.py --cases projection, two runs). With an
+# operator per member too the batched loop was 0.8 to 1.13 times as long at 32x16, 1.15 to 1.43
+# times at 128x64 (one run): no clear winner there, so one rule for both. Other backends keep the
 # batched loop (not measured there). Read when a vmapped solve is lowered, for the default backend:
 # jit keeps the program it compiled first, so set it before compiling (or jax.clear_caches()).
 BATCH_SEQUENTIALLY = True
