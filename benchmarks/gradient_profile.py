@@ -35,7 +35,7 @@ Cases:
 
 Usage::
 
-    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 2)
+    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 3)
     python benchmarks/gradient_profile.py --cases residuals
 """
 
@@ -317,13 +317,11 @@ def projection(scale: int, rounds: int = 15) -> dict:
     rtol, max_steps = cfg.pressure.rtol, cfg.pressure.max_iterations
 
     def solve(weights, b):
-        # project's solver and V-cycle, its coefficients built in the program; without project's
-        # absolute floors (atol, anorm), which a random right-hand side does not reach
+        # project's operator, preconditioner and solver, the coefficients built in the program;
+        # without project's absolute floors (atol, anorm), which a random right-hand side does not reach
         stencil = multigrid.stencil_parts(g, weights, None, True)
         apply, _, fluid, _ = stencil
-        precond = multigrid.vcycle_preconditioner(
-            g, bcs, weights, fluid, cfg.pressure.smoothing, keep_buffers=True, fine=stencil
-        )
+        precond = pressure.preconditioner(g, bcs, weights, stencil, cfg.pressure, keep_buffers=True)
         y, stats = pcg.solve_spd(apply, b * fluid, rtol=rtol, max_steps=max_steps, preconditioner=precond)
         return y, stats["num_steps"]
 
