@@ -109,13 +109,14 @@ def test_gradients_wrt_erosion_constants():
         return jnp.sum(weight * B.heaviside(out.bodies.phi[0], 2 * HB))
 
     theta0 = jnp.array([0.02, 0.8, 0.4, -0.01])
-    f = jax.jit(loss)
     rev = jax.jit(jax.grad(loss))(theta0)
+    # the differences take the loss from the forward-mode program: one compilation fewer
+    jvp = jax.jit(lambda theta, e: jax.jvp(loss, (theta,), (e,)))
     for i in range(4):
         e = jnp.zeros(4).at[i].set(1.0)
         h = 1e-6 * float(theta0[i])
-        fd = (f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h)
-        fwd = jax.jvp(f, (theta0,), (e,))[1]
+        fd = (jvp(theta0 + h * e, e)[0] - jvp(theta0 - h * e, e)[0]) / (2 * h)
+        fwd = jvp(theta0, e)[1]
         assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
         assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
 

@@ -174,22 +174,26 @@ def _with_phi(bodies, phi):
 def test_every_constant_gradient_matches_central_differences(case):
     """For every fit-able constant of the law (erosion, settling, acid): the gradient of each loss
     through 20 or more coupled steps matches float64 central differences to a relative 1e-4, and
-    forward mode (jacfwd) matches reverse mode (jacrev)."""
+    forward mode (a JVP per constant) matches reverse mode (jacrev)."""
     make, free = CONSTANTS[case]
     problem, f = _all_losses(make(), free)
     theta = jnp.asarray(problem.theta0())
-    fj = jax.jit(f)
     rev = np.asarray(jax.jit(jax.jacrev(f))(theta))
-    fwd = np.asarray(jax.jit(jax.jacfwd(f))(theta))
+    # One program gives the losses and their forward-mode derivative; the differences take their
+    # values from it, which spares a compilation (this test is bound by compile time).
+    jvp = jax.jit(lambda th, v: jax.jvp(f, (th,), (v,)))
+    value = np.asarray(jvp(theta, jnp.zeros_like(theta))[0])
     eps = 1e-5
     for i, name in enumerate(problem.parameters.names):
-        e = np.zeros(theta.shape[0])
-        e[i] = eps
-        fd = (np.asarray(fj(theta + e)) - np.asarray(fj(theta - e))) / (2 * eps)
+        unit = jnp.zeros_like(theta).at[i].set(1.0)
+        fd = (np.asarray(jvp(theta + eps * unit, unit)[0]) - np.asarray(jvp(theta - eps * unit, unit)[0])) / (
+            2 * eps
+        )
+        fwd = np.asarray(jvp(theta, unit)[1])
         for j, loss in enumerate(("sdf", "occupancy", "surface", "silhouette")):
-            scale = max(abs(fd[j]), 1e-8 * abs(float(fj(theta)[j])), 1e-12)
+            scale = max(abs(fd[j]), 1e-8 * abs(float(value[j])), 1e-12)
             assert abs(rev[j, i] - fd[j]) <= 1e-4 * scale, (name, loss, rev[j, i], fd[j])
-            assert abs(fwd[j, i] - rev[j, i]) <= 1e-6 * max(abs(rev[j, i]), 1e-12), (name, loss)
+            assert abs(fwd[j] - rev[j, i]) <= 1e-6 * max(abs(rev[j, i]), 1e-12), (name, loss)
         assert np.any(np.abs(fd) > 0), name  # the constant matters to at least one loss
 
 

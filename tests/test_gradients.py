@@ -72,18 +72,21 @@ def _central_difference(loss, args, direction, h):
 @pytest.mark.parametrize(
     "advection", [pytest.param("maccormack_unclamped", marks=pytest.mark.slow), "semi_lagrangian"]
 )
-@pytest.mark.parametrize("which", ["buoyancy", "kappa", "initial_field"])
-def test_gradient_matches_central_differences(which, advection):
+def test_gradient_matches_central_differences(advection):
+    """Along the buoyancy, the diffusivity and the initial smoke in turn: reverse and forward mode
+    against central differences (relative 1e-4) and each other (1e-8). One test for the three, so
+    that one process compiles the programs once (parametrised, pytest-xdist's workers compiled
+    them each)."""
     loss, grad, jvp, args = smoke_problem(advection)
-    index = {"buoyancy": 0, "kappa": 1, "initial_field": 2}[which]
     full = _direction()
-    direction = tuple(d if i == index else jnp.zeros_like(d) for i, d in enumerate(full))
+    gradient = grad(*args)
+    for index, which in enumerate(("buoyancy", "kappa", "initial_field")):
+        direction = tuple(d if i == index else jnp.zeros_like(d) for i, d in enumerate(full))
+        reverse = sum(jnp.vdot(g, d) for g, d in zip(gradient, direction))
+        forward = jvp(args, direction)
+        fd = _central_difference(loss, args, direction, 1e-5)
 
-    reverse = sum(jnp.vdot(g, d) for g, d in zip(grad(*args), direction))
-    forward = jvp(args, direction)
-    fd = _central_difference(loss, args, direction, 1e-5)
-
-    assert np.isfinite(float(reverse)) and abs(float(fd)) > 1e-8
-    np.testing.assert_allclose(float(reverse), float(fd), rtol=1e-4)
-    np.testing.assert_allclose(float(forward), float(fd), rtol=1e-4)
-    np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-8)
+        assert np.isfinite(float(reverse)) and abs(float(fd)) > 1e-8, which
+        np.testing.assert_allclose(float(reverse), float(fd), rtol=1e-4, err_msg=which)
+        np.testing.assert_allclose(float(forward), float(fd), rtol=1e-4, err_msg=which)
+        np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-8, err_msg=which)

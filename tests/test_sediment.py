@@ -155,11 +155,12 @@ def test_gradient_wrt_particle_radius():
         )
 
     r0 = jnp.asarray(RADIUS)
-    f = jax.jit(loss)
+    # the differences take the loss from the forward-mode program: one compilation fewer
+    jvp = jax.jit(lambda r: jax.jvp(loss, (r,), (jnp.ones(()),)))
     h = 1e-6
-    fd = (f(r0 + h) - f(r0 - h)) / (2 * h)
+    fd = (jvp(r0 + h)[0] - jvp(r0 - h)[0]) / (2 * h)
     rev = jax.jit(jax.grad(loss))(r0)
-    fwd = jax.jvp(f, (r0,), (jnp.ones(()),))[1]
+    fwd = jvp(r0)[1]
     assert abs(float(rev - fd)) <= 1e-4 * abs(float(fd)), (float(rev), float(fd))
     assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (float(fwd), float(fd))
 
