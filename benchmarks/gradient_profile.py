@@ -32,10 +32,16 @@ Cases:
   batched loop, in interleaved rounds (``ms_{sequential,batched}_{n}``); and the same with an
   operator per member (``ms_ops_*``, the weights scaled by 1 + 0.1 i, as a ``Joint``'s
   experiments batch their operators).
+* ``levelset``: the level set's derivatives alone, on the flume body's level set at ``scale`` 1
+  and 4 (24x20 and 96x80 cells): ten TVD-RK3 steps of motion by a normal speed that varies over
+  the body (``motion``, CFL number 0.5) and a reinitialisation of ten pseudo-time steps
+  (``reinit``), for both schemes; the compiled forward run, one ``jax.jvp`` (one tangent) and
+  ``jax.grad``, with respect to a factor on the speed (on the field for ``reinit``), in
+  interleaved rounds; ``*_over_forward`` their ratios to the forward run.
 
 Usage::
 
-    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 3)
+    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 3, levelset 2)
     python benchmarks/gradient_profile.py --cases residuals
 """
 
@@ -54,7 +60,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from common import emit, load_avg, log, machine
 
-CASES = ("rollout", "step", "residuals", "parts", "projection")
+CASES = ("rollout", "step", "residuals", "parts", "projection", "levelset")
 
 
 def _jax():
@@ -369,6 +375,59 @@ def projection(scale: int, rounds: int = 15) -> dict:
     return out
 
 
+def levelset_cost(scale: int, rounds: int = 21) -> dict:
+    jax = _jax()
+    import jax.numpy as jnp
+
+    from common import interleaved
+    from jaxerode import levelset
+
+    scene, _ = _flume(scale, 1)
+    phi = scene.state.bodies.phi[0]
+    h = scene.state.bodies.spacing[0]
+    # a loss that weighs every cell differently, and a speed that varies over the body
+    w = jnp.sin(0.37 * jnp.arange(phi.size, dtype=phi.dtype).reshape(phi.shape))
+    speed = -0.05 * (1.0 + 0.1 * w)
+    dt = 0.5 / (0.055 * float(jnp.sum(1.0 / h)))  # CFL number 0.5 at the largest speed, 0.055
+    compiled = {}
+    for scheme in levelset.SCHEMES:
+
+        def motion(a, scheme=scheme):
+            def one(p, _):
+                return levelset.rk3(
+                    lambda q: levelset.motion_rate(q, h, speed * a, None, scheme), p, dt
+                ), None
+
+            return jnp.sum(w * jax.lax.scan(one, phi, None, length=10)[0])
+
+        def reinit(a, scheme=scheme):
+            return jnp.sum(w * levelset.reinitialise(phi * a, h, 10, scheme))
+
+        for name, loss in (("motion", motion), ("reinit", reinit)):
+            fns = {
+                "forward": loss,
+                "jvp": lambda a, loss=loss: jax.jvp(loss, (a,), (jnp.ones_like(a),)),
+                "rev": jax.grad(loss),
+            }
+            for mode, fn in fns.items():
+                compiled[f"{scheme}_{name}_{mode}"] = jax.jit(fn).lower(jnp.ones((), phi.dtype)).compile()
+    x = jnp.ones((), phi.dtype)
+    calls = {key: functools.partial(lambda f: jax.block_until_ready(f(x)), f) for key, f in compiled.items()}
+    times = interleaved(calls, rounds)
+    out = {"body_cells": list(phi.shape), "rk3_steps": 10, "rounds": rounds}
+    for key, ms in times.items():
+        out[f"ms_{key}"] = round(statistics.median(ms), 3)
+        out[f"ms_{key}_min"] = round(min(ms), 3)
+    for scheme in levelset.SCHEMES:
+        for name in ("motion", "reinit"):
+            base = out[f"ms_{scheme}_{name}_forward"]
+            for mode in ("jvp", "rev"):
+                out[f"{scheme}_{name}_{mode}_over_forward"] = round(
+                    out[f"ms_{scheme}_{name}_{mode}"] / base, 2
+                )
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {', '.join(CASES)}")
@@ -394,6 +453,8 @@ def main(argv=None) -> int:
             jobs.append((case, functools.partial(parts, args.steps)))
         elif case == "projection":
             jobs += [(case, functools.partial(projection, s)) for s in scales]
+        elif case == "levelset":
+            jobs += [(case, functools.partial(levelset_cost, s)) for s in scales]
         else:
             ap.error(f"unknown case {case!r}; cases: {', '.join(CASES)}")
     for case, job in jobs:
