@@ -41,7 +41,7 @@ Cases:
 
 Usage::
 
-    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 3, levelset 2)
+    python benchmarks/gradient_profile.py            # all cases (5 minutes on 2 cores, parts about 6 more, projection 3, levelset 1)
     python benchmarks/gradient_profile.py --cases residuals
 """
 
