@@ -327,7 +327,7 @@ def projection(scale: int, rounds: int = 15) -> dict:
         # without project's absolute floors (atol, anorm), which a random right-hand side does not reach
         stencil = multigrid.stencil_parts(g, weights, None, True)
         apply, _, fluid, _ = stencil
-        precond = pressure.preconditioner(g, bcs, weights, stencil, cfg.pressure, keep_buffers=True)
+        precond = pressure.preconditioner(g, weights, stencil, cfg.pressure, keep_buffers=True)
         y, stats = pcg.solve_spd(apply, b * fluid, rtol=rtol, max_steps=max_steps, preconditioner=precond)
         return y, stats["num_steps"]
 
@@ -393,6 +393,8 @@ def levelset_cost(scale: int, rounds: int = 21) -> dict:
     for scheme in levelset.SCHEMES:
 
         def motion(a, scheme=scheme):
+            # RK3 steps directly, not levelset.advance, whose substep loop and cond would be
+            # timed with them
             def one(p, _):
                 return levelset.rk3(
                     lambda q: levelset.motion_rate(q, h, speed * a, None, scheme), p, dt

@@ -103,7 +103,7 @@ def profile(n, ndim, args):
     u, g, bcs, fractions, u_solid, q0, pcfg = pargs
     weights = pressure.face_weights(g, bcs, fractions)
     apply, _, fluid = pressure.poisson(g, bcs, weights)
-    precond = multigrid.vcycle_preconditioner(g, bcs, weights, fluid, pcfg.smoothing)
+    precond = multigrid.vcycle_preconditioner(g, weights, fluid, pcfg.smoothing)
     key = jax.random.PRNGKey(0)
     r = jax.random.normal(key, g.shape, jnp.float32) * fluid
     inner = args.inner
@@ -147,9 +147,9 @@ def compare_variants(pargs, args):
         smoothing = kw.pop("smoothing", pcfg.smoothing)
 
         def project(u, q0, kw=kw, smoothing=smoothing):
-            def variant(grid, bcs_, weights, fluid, _smoothing, **given):
+            def variant(grid, weights, fluid, _smoothing, **given):
                 # project's own keywords (keep_buffers, fine) pass through; the variant's win
-                return original(grid, bcs_, weights, fluid, smoothing, **{**given, **kw})
+                return original(grid, weights, fluid, smoothing, **{**given, **kw})
 
             multigrid.vcycle_preconditioner = variant
             try:

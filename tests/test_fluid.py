@@ -148,9 +148,7 @@ def test_split_gauss_seidel_vcycle_is_the_masked_one_and_symmetric(case):
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def assemble(smoother, smoothing, weights, fluid):
-        vcycle = multigrid.vcycle_preconditioner(
-            g, bcs, weights, fluid, smoothing, smoother=smoother, min_cells=2
-        )
+        vcycle = multigrid.vcycle_preconditioner(g, weights, fluid, smoothing, smoother=smoother, min_cells=2)
         eye = jnp.eye(fluid.size, dtype=jnp.float64).reshape((fluid.size, *g.shape))
         return jax.vmap(vcycle)(eye).reshape(fluid.size, -1)
 

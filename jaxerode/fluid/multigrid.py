@@ -26,7 +26,6 @@ import itertools
 import jax.numpy as jnp
 from jax import lax
 
-from ..boundary import Boundaries
 from ..grid import Grid, materialise, take
 
 
@@ -285,7 +284,6 @@ class _SplitGaussSeidel:
 
 def vcycle_preconditioner(
     grid: Grid,
-    bcs: Boundaries,
     weights,
     fluid,
     smoothing: int = 2,

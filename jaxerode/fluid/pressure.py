@@ -103,9 +103,7 @@ def poisson(grid: Grid, bcs: Boundaries, weights, dirichlet=None, keep_buffers=F
     return multigrid.stencil_operator(grid, weights, dirichlet, keep_buffers)
 
 
-def preconditioner(
-    grid: Grid, bcs: Boundaries, weights, stencil, config: PressureConfig, dirichlet=None, keep_buffers=False
-):
+def preconditioner(grid: Grid, weights, stencil, config: PressureConfig, dirichlet=None, keep_buffers=False):
     """The preconditioner ``r -> z`` of the pressure solve that ``config.preconditioner`` names
     (None for ``"none"``), for the operator of ``weights`` (``poisson``'s, walls and inflows zeroed)
     whose ``multigrid.stencil_parts`` are ``stencil``. Units: z in those of q per those of r."""
@@ -113,7 +111,6 @@ def preconditioner(
         # The V-cycle's finest level is PCG's operator, unless Dirichlet cells make them differ.
         return multigrid.vcycle_preconditioner(
             grid,
-            bcs,
             weights,
             stencil[2],
             config.smoothing,
@@ -178,7 +175,7 @@ def project(
     else:
         operator = apply
 
-    precond = preconditioner(grid, bcs, weights, stencil, config, dirichlet, keep_buffers)
+    precond = preconditioner(grid, weights, stencil, config, dirichlet, keep_buffers)
     # An absolute floor: without it a right-hand side that is only roundoff (a flow already
     # divergence free) runs PCG to max_iterations chasing a relative tolerance it cannot meet.
     eps = jnp.finfo(rhs.dtype).eps
