@@ -121,6 +121,17 @@ def interleaved(calls: dict, rounds: int, per_call: int = 1) -> dict:
     return times
 
 
+def medians(times: dict, digits: int = 3) -> dict:
+    """``ms_{key}`` (the median) and ``ms_{key}_min`` of each entry of ``interleaved``'s result, in ms."""
+    import statistics
+
+    out = {}
+    for key, ms in times.items():
+        out[f"ms_{key}"] = round(statistics.median(ms), digits)
+        out[f"ms_{key}_min"] = round(min(ms), digits)
+    return out
+
+
 def spread(times: list, prefix: str = "") -> dict:
     """``ms_per_step`` (the median of ``times``, ms) and its ``_min`` and ``_max``, keys prefixed."""
     import statistics

@@ -58,7 +58,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-from common import emit, load_avg, log, machine
+from common import emit, load_avg, log, machine, medians
 
 CASES = ("rollout", "step", "residuals", "parts", "projection", "levelset")
 
@@ -290,9 +290,7 @@ def parts(steps: int, rounds: int = 9) -> dict:
         out[f"grad_{name}"] = [float(v) for v in compiled[f"{name}_rev"](x)]
         out[f"jacfwd_{name}"] = [float(v) for v in compiled[f"{name}_jacfwd"](x)]
         out[f"hlo_ops_{name}_rev"] = compiled[f"{name}_rev"].as_text().count(" = ")
-    for key, ms in times.items():
-        out[f"ms_{key}"] = round(statistics.median(ms), 2)
-        out[f"ms_{key}_min"] = round(min(ms), 2)
+    out.update(medians(times, 2))
     for name in losses:
         for mode in ("rev", "jacfwd"):
             out[f"{name}_{mode}_over_forward"] = round(
@@ -363,10 +361,8 @@ def projection(scale: int, rounds: int = 15) -> dict:
     }
     times = interleaved(calls, rounds)
     out = {"grid": list(g.shape), "rounds": rounds, "rtol": rtol}
-    for key, ms in times.items():
-        out[f"ms_{key}"] = round(statistics.median(ms), 3)
-        out[f"ms_{key}_min"] = round(min(ms), 3)
-        out[f"iterations_{key}"] = steps[key]
+    out.update(medians(times))
+    out.update({f"iterations_{key}": steps[key] for key in times})
     for kind, n in variants:
         out[f"{kind}batched_over_sequential_{n}"] = round(
             out[f"ms_{kind}batched_{n}"] / out[f"ms_{kind}sequential_{n}"], 2
@@ -417,9 +413,7 @@ def levelset_cost(scale: int, rounds: int = 21) -> dict:
     calls = {key: functools.partial(lambda f: jax.block_until_ready(f(x)), f) for key, f in compiled.items()}
     times = interleaved(calls, rounds)
     out = {"body_cells": list(phi.shape), "rk3_steps": 10, "rounds": rounds}
-    for key, ms in times.items():
-        out[f"ms_{key}"] = round(statistics.median(ms), 3)
-        out[f"ms_{key}_min"] = round(min(ms), 3)
+    out.update(medians(times))
     for scheme in levelset.SCHEMES:
         for name in ("motion", "reinit"):
             base = out[f"ms_{scheme}_{name}_forward"]

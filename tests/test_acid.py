@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jaxerode as je
+from gradcheck import assert_matches_central_differences
 from jaxerode import bodies as B
 from jaxerode.phenomena import acid as A
 
@@ -222,17 +223,7 @@ def test_gradients_wrt_arrhenius_constants():
         )
 
     theta0 = jnp.array([200.0, 1500.0, 0.2])
-    rev = jax.jit(jax.grad(loss))(theta0)
-    # One program gives the loss and its forward-mode derivative: the differences take their
-    # values from it, which spares a third compilation (this test is bound by compile time).
-    jvp = jax.jit(lambda theta, e: jax.jvp(loss, (theta,), (e,)))
-    for i in range(3):
-        e = jnp.zeros(3).at[i].set(1.0)
-        h = 1e-6 * float(theta0[i])
-        fd = (jvp(theta0 + h * e, e)[0] - jvp(theta0 - h * e, e)[0]) / (2 * h)
-        fwd = jvp(theta0, e)[1]
-        assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
-        assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
+    assert_matches_central_differences(loss, theta0, 1e-6 * theta0)
 
 
 def test_acid_config_checks():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import jaxerode as je
+from gradcheck import assert_matches_central_differences
 from jaxerode import bodies as B
 from jaxerode.phenomena import erosion as E
 
@@ -109,16 +110,7 @@ def test_gradients_wrt_erosion_constants():
         return jnp.sum(weight * B.heaviside(out.bodies.phi[0], 2 * HB))
 
     theta0 = jnp.array([0.02, 0.8, 0.4, -0.01])
-    rev = jax.jit(jax.grad(loss))(theta0)
-    # the differences take the loss from the forward-mode program: one compilation fewer
-    jvp = jax.jit(lambda theta, e: jax.jvp(loss, (theta,), (e,)))
-    for i in range(4):
-        e = jnp.zeros(4).at[i].set(1.0)
-        h = 1e-6 * float(theta0[i])
-        fd = (jvp(theta0 + h * e, e)[0] - jvp(theta0 - h * e, e)[0]) / (2 * h)
-        fwd = jvp(theta0, e)[1]
-        assert abs(float(rev[i] - fd)) <= 1e-4 * abs(float(fd)), (i, float(rev[i]), float(fd))
-        assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (i, float(fwd), float(fd))
+    assert_matches_central_differences(loss, theta0, 1e-6 * theta0)
 
     with pytest.raises(ValueError, match="checkpoint must be 'auto', 'chunk', 'step' or 'none'"):
         je.rollout(state, je.make_params(cfg), cfg, 2, checkpoint="all")

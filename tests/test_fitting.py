@@ -180,16 +180,16 @@ def test_every_constant_gradient_matches_central_differences(case):
     theta = jnp.asarray(problem.theta0())
     rev = np.asarray(jax.jit(jax.jacrev(f))(theta))
     # One program gives the losses and their forward-mode derivative; the differences take their
-    # values from it, which spares a compilation (this test is bound by compile time).
+    # values from it, which spares a compilation (this test is bound by compile time). Its primal
+    # is the forward's: test_levelset and test_grid check that for the derivative rules.
     jvp = jax.jit(lambda th, v: jax.jvp(f, (th,), (v,)))
-    value = np.asarray(jvp(theta, jnp.zeros_like(theta))[0])
     eps = 1e-5
     for i, name in enumerate(problem.parameters.names):
         unit = jnp.zeros_like(theta).at[i].set(1.0)
         fd = (np.asarray(jvp(theta + eps * unit, unit)[0]) - np.asarray(jvp(theta - eps * unit, unit)[0])) / (
             2 * eps
         )
-        fwd = np.asarray(jvp(theta, unit)[1])
+        value, fwd = (np.asarray(x) for x in jvp(theta, unit))
         for j, loss in enumerate(("sdf", "occupancy", "surface", "silhouette")):
             scale = max(abs(fd[j]), 1e-8 * abs(float(value[j])), 1e-12)
             assert abs(rev[j, i] - fd[j]) <= 1e-4 * scale, (name, loss, rev[j, i], fd[j])

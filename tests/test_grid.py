@@ -57,7 +57,9 @@ def test_sample_displaced_derivatives_match_central_differences(ndim):
     dq = jax.random.normal(k[ndim + 1], qp.shape, jnp.float64)
     dd = [jax.random.normal(k[ndim + 2 + a], shape, jnp.float64) for a in range(ndim)]
     f = lambda q, d: sample_displaced(q, d)
-    _, jv = jax.jvp(f, (qp, disp), (dq, dd))
+    value, jv = jax.jvp(f, (qp, disp), (dq, dd))
+    # the derivative rule returns the sampler's value with the tangent
+    np.testing.assert_allclose(value, f(qp, disp), rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(f(qp, disp)))))
     h = 1e-6
     fd = (
         f(qp + h * dq, [d + h * e for d, e in zip(disp, dd)])

@@ -233,18 +233,23 @@ def test_weno5_derivative_rule_matches_autodiff_of_the_formula():
 
     def checks(fn, q):
         loss = lambda q: sum(jnp.sum(w * o) for w, o in zip((weight, direction), fn(q)))
-        tangent = jax.jvp(fn, (q,), (direction,))[1]
+        primal, tangent = jax.jvp(fn, (q,), (direction,))
         hvp = jax.jvp(jax.grad(loss), (q,), (direction,))[1]
-        return fn(q), tangent, jax.grad(loss)(q), hvp
+        return fn(q), primal, tangent, jax.grad(loss)(q), hvp
 
     second = 0
     for axis in (0, 1):
         rule = jax.jit(lambda q, axis=axis: checks(lambda r: ls.one_sided(r, axis, h), q))
         ref = jax.jit(lambda q, axis=axis: checks(lambda r: formula(r, axis), q))
         for i, q in enumerate(fields):
-            (value, tangent, grad, hvp), (value_ref, tangent_ref, grad_ref, hvp_ref) = rule(q), ref(q)
-            for a, b in zip(value, value_ref):
+            (value, primal, tangent, grad, hvp), (value_ref, _, tangent_ref, grad_ref, hvp_ref) = (
+                rule(q),
+                ref(q),
+            )
+            # the value, and the value the derivative rule returns with its tangent
+            for a, p, b in zip(value, primal, value_ref):
                 assert np.array_equal(a, b)
+                np.testing.assert_allclose(p, b, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(b))))
             for got, want in zip((*tangent, grad), (*tangent_ref, grad_ref)):
                 scale = float(jnp.max(jnp.abs(want)))
                 assert scale > 0
@@ -261,7 +266,7 @@ def test_weno5_derivative_rule_matches_autodiff_of_the_formula():
 
 def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
     """``rk3`` runs its stages unrolled and differentiates a scan of them: the value is the
-    unrolled arithmetic bit for bit, and forward and reverse derivatives (with respect to the
+    unrolled arithmetic bit for bit (the derivative program's value equals it to roundoff), and forward and reverse derivatives (with respect to the
     field and a speed passed as an argument, next to a boolean mask, or closed over in a scan
     under jacfwd) equal autodiff of the unrolled stages."""
     n, h, dt = 16, 1.0 / 16, 0.01
@@ -285,8 +290,10 @@ def test_rk3_derivative_rule_matches_autodiff_of_the_stages():
 
     assert np.array_equal(jax.jit(stepped)(phi0, speed0), jax.jit(unrolled)(phi0, speed0))
     direction = (jnp.cos(3.0 * x[..., 0]) * x[..., 1], 0.1 * jnp.sin(5.0 * x[..., 1]))
-    tan = jax.jit(lambda q, s: jax.jvp(stepped, (q, s), direction)[1])(phi0, speed0)
-    tan_ref = jax.jit(lambda q, s: jax.jvp(unrolled, (q, s), direction)[1])(phi0, speed0)
+    primal, tan = jax.jit(lambda q, s: jax.jvp(stepped, (q, s), direction))(phi0, speed0)
+    value_ref, tan_ref = jax.jit(lambda q, s: jax.jvp(unrolled, (q, s), direction))(phi0, speed0)
+    # the rule's scanned stages return the unrolled stages' value with the tangent
+    np.testing.assert_allclose(primal, value_ref, rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(value_ref))))
     scale = float(jnp.max(jnp.abs(tan_ref)))
     assert scale > 0
     np.testing.assert_allclose(tan, tan_ref, rtol=0, atol=1e-12 * scale)

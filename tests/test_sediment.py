@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jaxerode as je
+from gradcheck import assert_matches_central_differences
 from jaxerode import bodies as B
 from jaxerode.phenomena import sediment as S
 
@@ -154,15 +155,7 @@ def test_gradient_wrt_particle_radius():
             B.heaviside(out.bodies.phi[0], 2 * hb) * w
         )
 
-    r0 = jnp.asarray(RADIUS)
-    # the differences take the loss from the forward-mode program: one compilation fewer
-    jvp = jax.jit(lambda r: jax.jvp(loss, (r,), (jnp.ones(()),)))
-    h = 1e-6
-    fd = (jvp(r0 + h)[0] - jvp(r0 - h)[0]) / (2 * h)
-    rev = jax.jit(jax.grad(loss))(r0)
-    fwd = jvp(r0)[1]
-    assert abs(float(rev - fd)) <= 1e-4 * abs(float(fd)), (float(rev), float(fd))
-    assert abs(float(fwd - fd)) <= 1e-4 * abs(float(fd)), (float(fwd), float(fd))
+    assert_matches_central_differences(lambda r: loss(r[0]), jnp.asarray([RADIUS]), [1e-6])
 
 
 def eqx_state(state):
