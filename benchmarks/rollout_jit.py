@@ -54,8 +54,8 @@ def main(argv=None) -> int:
     target = [Target(args.steps * dt, 0, "sdf", shrunk)]
     inlined = fp.Problem(scene, ["erosion.k", "erosion.tau_c"], target)
     nested = fp.Problem(scene, ["erosion.k", "erosion.tau_c"], target)
-    inlined._simulate_from = lambda state, params: fp._segments(
-        state, params, inlined.scene.config, inlined._plan
+    inlined._simulate_from = lambda state, params, schedules: fp._segments(
+        state, params, inlined.scene.config, inlined._plan, schedules
     )
     theta = jnp.asarray(nested.theta0())
     make = {

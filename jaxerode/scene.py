@@ -49,6 +49,7 @@ from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .shapes import SHAPES, Obstacle
+from .timestep import levelset_rates, speed_bound
 from .world import Config, Params, ScalarField, State, make_params, make_state
 
 
@@ -2068,8 +2069,6 @@ def check_fixed_dt(
     and the scene (velocity, inflows, moving walls, obstacles, bodies' rigid motion), and, given
     ``params`` with moving body surfaces, the level-set bound ``dt * |speed| * sum(1 / h) /
     solids.max_substeps <= solids.cfl`` of every body (``bodies`` names them)."""
-    from .simulate import levelset_rates, speed_bound  # the outer loop owns the speed estimates
-
     ctx = _Ctx(source)
 
     n = round(frame_dt / dt)

@@ -2,9 +2,9 @@
 
 Plain Python around one jitted function; nothing here is differentiated (use ``jaxerode.rollout``
 for that). Per output frame of ``frame_dt`` seconds the loop picks the number of substeps from the
-fastest speed in the scene, ``n = max(1, ceil(frame_dt * speed / (cfl * min_dx)))``, and takes them
-in a single call whose step count is a traced argument (``lax.fori_loop``), so a change of ``n``
-never recompiles. The on-disk formats are documented in ``docs/scenes.md``.
+stability bounds of :mod:`jaxerode.timestep` (the rule ``fitting`` repeats) and takes them in a
+single call whose step count is a traced argument (``lax.fori_loop``), so a change of ``n`` never
+recompiles. The on-disk formats are documented in ``docs/scenes.md``.
 """
 
 from __future__ import annotations
@@ -22,14 +22,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import bodies as solid
-from . import levelset, world
+from . import world
 from .files import atomic_write
 from .frame import Frame
 from .grid import Grid
-from .phenomena import acid as acid_law
-from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .scene import Scene, SceneError, check_fixed_dt
+from .timestep import (  # noqa: F401 (the bounds are physics; simulate.* keeps their old names)
+    _fluid_substeps,
+    _phenomena,
+    advance,
+    levelset_limit,
+    levelset_rates,
+    settling_bound,
+    speed_bound,
+    substeps,
+    surface_speeds,
+)
 
 CHECKPOINT = "checkpoint.npz"
 SUMMARY = "summary.json"
@@ -47,195 +56,6 @@ class SimulationError(RuntimeError):
         super().__init__(message)
         self.field = field
         self.step = step
-
-
-# ---------------------------------------------------------------------------------------------
-# Speeds and substeps.
-
-
-def _extent(ob) -> float:
-    """Distance from an obstacle's centre to its farthest surface point (length)."""
-    if ob.shape == "sphere":
-        return ob.size[0]
-    return math.hypot(*ob.size)
-
-
-def _body_extents(b) -> np.ndarray:
-    """Per slot of a host Bodies: the farthest world distance of its grid's box from its frame origin."""
-    ext = np.asarray(b.shape, np.float64) * np.asarray(b.spacing, np.float64)  # (capacity, d)
-    lo = np.asarray(b.origin, np.float64)
-    far = np.maximum(np.abs(lo), np.abs(lo + ext))  # per axis, the farther face
-    return np.sqrt(np.sum(far * far, axis=1)) * np.asarray(b.frame.scale, np.float64)
-
-
-def settling_bound(config: world.Config, params: world.Params | None) -> float:
-    """The Stokes settling speed of the suspended sediment (length/s; equation 10 at c = 0, the
-    fastest, since hindering only slows it), or 0 without ``Config.sediment``."""
-    if config.sediment is None or params is None or params.sediment is None:
-        return 0.0
-    g = jnp.asarray(params.gravity)
-    return abs(float(sediment_law.settling_speed(jnp.zeros((), g.dtype), g, params.sediment, "paper")))
-
-
-def speed_bound(
-    config: world.Config, state: world.State | None = None, params: world.Params | None = None
-) -> float:
-    """The fastest speed in the scene (length/s): the inflow speeds, the moving walls, the
-    obstacles' and bodies' rigid motion (``|v| + |omega| * (extent + dx)``, the faces near the
-    surface that take the solid's velocity), given a state its largest velocity component, and
-    given params the sediment's Stokes settling speed (its explicit flux is stable for
-    ``u_s dt / dx <= 1``, so it shares the fluid's CFL bound)."""
-    s = settling_bound(config, params)
-    for pair in config.boundaries:
-        for side in pair:
-            if side.kind == "inflow":
-                s = max(s, abs(side.speed))
-            elif side.kind == "wall" and side.velocity is not None:
-                s = max(s, math.hypot(*side.velocity))
-    h = config.grid.min_spacing
-    for ob in config.obstacles:
-        w = ob.angular_velocity
-        w = abs(w) if isinstance(w, float) else math.hypot(*w)
-        s = max(s, math.hypot(*ob.velocity) + w * (_extent(ob) + h))
-    if state is not None and state.bodies is not None:
-        b = jax.device_get(state.bodies)
-        v = np.linalg.norm(np.asarray(b.velocity, np.float64), axis=1)
-        w = np.linalg.norm(np.asarray(b.angular_velocity, np.float64), axis=1)
-        rigid = np.where(np.asarray(b.active), v + w * (_body_extents(b) + h), 0.0)
-        s = max(s, float(rigid.max(initial=0.0)))
-    if state is not None:
-        s = max(s, float(world.max_speed(state.u)))
-    return s
-
-
-def _phenomena(config: world.Config) -> bool:
-    """Whether a phenomenon (erosion, deposition, acid) sets surface speeds from the flow."""
-    sed = config.sediment
-    return config.erosion is not None or (sed is not None and bool(sed.ground)) or config.acid is not None
-
-
-@functools.partial(jax.jit, static_argnames=("config",))
-def _surface_motion(state, params, config):
-    """Per slot, the level-set rate ``max over cells of sum_a (|s| + |v_a|) / h_a`` (1/time, local
-    units) and the fastest surface speed ``max |s| + |v|`` (world length/time) of the normal speed
-    ``s`` (the body's own plus erosion's) and the deposition velocity ``v``, evaluated on ``state``
-    as the step evaluates them."""
-    bodies = state.bodies
-    d, dtype = config.grid.ndim, bodies.phi.dtype
-    pad = (1,) * d
-    speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + pad), bodies.phi.shape)
-    if config.erosion is not None:
-        speed = speed + erosion_law.erosion_speed(
-            bodies, state.u, config.grid, config.boundaries, params.erosion, config.erosion
-        )
-    if config.acid is not None:
-        # the reaction's own split step, counted with the flow's: a bound on both
-        speed = speed + acid_law.surface_speed(bodies, state.scalars, config.grid, params.acid, config.acid)
-    live = bodies.active.reshape((-1,) + pad)
-    speed = jnp.where(live, speed, 0.0)
-    scale = bodies.frame.scale.reshape((-1,) + pad)
-    top = jnp.abs(speed)
-    sed = config.sediment
-    if sed is not None and sed.ground:
-        vel = sediment_law.deposition_velocity(
-            bodies, state.scalars[sed.field], params.gravity, config.grid, params.sediment, sed
-        )
-        vel = jnp.where(live[:, None], vel, 0.0)
-        top = top + jnp.sqrt(jnp.sum(vel * vel, axis=1))
-        rates = jax.vmap(lambda s, v, h: levelset.cfl_rate(h, s, v, dtype))(
-            speed / scale, vel / scale[:, None], bodies.spacing
-        )
-    else:
-        rates = jax.vmap(lambda s, h: levelset.cfl_rate(h, s, None, dtype))(speed / scale, bodies.spacing)
-    return rates, jnp.max(top.reshape(top.shape[0], -1), axis=1)
-
-
-def surface_speeds(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
-    """Per body slot, the fastest speed of its surface (world length/time) on ``state``: its
-    ``speed`` plus, with erosion or deposition, what the flow and the suspension give it now."""
-    settings = config.bodies
-    if settings is None or state.bodies is None:
-        return np.zeros(0)
-    b = jax.device_get(state.bodies)
-    if not config.moves_surfaces:
-        return np.zeros(b.capacity)
-    if _phenomena(config):
-        return np.asarray(_surface_motion(state, params, config=config)[1], np.float64)
-    return np.where(np.asarray(b.active), np.abs(np.asarray(params.body_speed, np.float64)), 0.0)
-
-
-def levelset_rates(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
-    """Per body slot, ``|speed| / scale * sum_a 1 / h_a`` (1/time): a fluid step ``dt`` moves the
-    body's surface with level-set CFL number ``dt * rate / substeps`` (equation 2 with TVD-RK3
-    substeps, see :func:`jaxerode.bodies.advance_surfaces`). With erosion or deposition the speed
-    is the one the flow and the suspension of ``state`` give (equations 8 and 11), cell by cell.
-    Zeros when the surfaces do not move."""
-    settings = config.bodies
-    if settings is None or state.bodies is None:
-        return np.zeros(0)
-    b = jax.device_get(state.bodies)
-    if not config.moves_surfaces:
-        return np.zeros(b.capacity)
-    if _phenomena(config):
-        rates = np.asarray(_surface_motion(state, params, config=config)[0], np.float64)
-        return np.where(np.asarray(b.active), rates, 0.0)
-    speed = np.abs(np.asarray(params.body_speed, np.float64))
-    rate = (
-        speed
-        / np.asarray(b.frame.scale, np.float64)
-        * np.sum(1.0 / np.asarray(b.spacing, np.float64), axis=1)
-    )
-    return np.where(np.asarray(b.active), rate, 0.0)
-
-
-def substeps(scene: Scene, speed: float, state: world.State | None = None) -> int:
-    """Steps for one frame so that ``dt * speed / min_dx <= cfl`` and every moving body surface
-    stays within its level-set bound ``dt * rate / solids.max_substeps <= solids.cfl`` (see
-    :func:`levelset_rates`, evaluated on ``state``, by default the scene's initial state);
-    ``frame_dt / dt`` for a fixed dt."""
-    if scene.dt is not None:
-        return round(scene.frame_dt / scene.dt)
-    n = _fluid_substeps(scene, speed)
-    settings = scene.config.bodies
-    if settings is not None and scene.config.moves_surfaces:
-        state = scene.state if state is None else state
-        rate = float(levelset_rates(scene.config, scene.params, state).max(initial=0.0))
-        n = max(n, math.ceil(scene.frame_dt * rate / (settings.cfl * settings.max_substeps)))
-    return n
-
-
-def _fluid_substeps(scene: Scene, speed: float) -> int:
-    h = scene.config.grid.min_spacing
-    return max(1, math.ceil(scene.frame_dt * speed / (scene.cfl * h)))
-
-
-# Level-set CFL numbers up to this factor over solids.cfl are round-off (float32 on the device).
-_LEVELSET_SLACK = 1.0 + 1e-4
-
-
-def _ls_limit(config: world.Config) -> float:
-    """The largest level-set CFL number a step may reach (``solids.cfl`` up to round-off)."""
-    return config.bodies.cfl * _LEVELSET_SLACK if config.bodies is not None else 0.0
-
-
-@functools.partial(jax.jit, static_argnames=("config",))
-def _advance(state, params, n, limit, config):
-    """``n`` (traced) steps; also returns the largest step CFL number, the first step above
-    ``limit``, and the same two for the bodies' level-set CFL number against ``solids.cfl``."""
-    ls_limit = _ls_limit(config)
-
-    def body(_, carry):
-        s, peak, first, lpeak, lfirst = carry
-        s = world.step(s, params, config)
-        first = jnp.where((first < 0) & (s.cfl > limit), s.step - 1, first)
-        if s.levelset_cfl is not None:
-            lc = s.levelset_cfl
-            lfirst = jnp.where((lfirst < 0) & (lc > ls_limit), s.step - 1, lfirst)
-            lpeak = jnp.maximum(lpeak, lc)
-        return s, jnp.maximum(peak, s.cfl), first, lpeak, lfirst
-
-    zero, none = jnp.zeros((), state.cfl.dtype), jnp.asarray(-1, jnp.int32)
-    return jax.lax.fori_loop(0, n, body, (state, zero, none, zero, none))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -754,8 +574,8 @@ def _failing_step(state: world.State, params: world.Params, at: int, limit, conf
     start and the flow and suspension at its end (erosion and deposition read those), recomputed
     (``limit`` as the frame loop passes it, so nothing recompiles)."""
     one = jnp.asarray(1, jnp.int32)
-    before = _advance(state, params, jnp.asarray(at - int(state.step), jnp.int32), limit, config=config)[0]
-    after = _advance(before, params, one, limit, config=config)[0]
+    before = advance(state, params, jnp.asarray(at - int(state.step), jnp.int32), limit, config=config)[0]
+    after = advance(before, params, one, limit, config=config)[0]
     return eqx.tree_at(lambda s: s.bodies, after, before.bodies)
 
 
@@ -907,7 +727,7 @@ def run(
             # Compile once up front (zero steps) so the timings below are of stepping alone.
             bar.show("compiling...")
             t0 = time.perf_counter()
-            jax.block_until_ready(_advance(state, params, jnp.asarray(0, jnp.int32), limit, config=config))
+            jax.block_until_ready(advance(state, params, jnp.asarray(0, jnp.int32), limit, config=config))
             compile_time = time.perf_counter() - t0
         frame_wall = []
         for k in range(done + 1, total + 1):
@@ -940,7 +760,7 @@ def run(
                 lambda s: (s.dt, s.t), state, (jnp.asarray(dt, dtype), jnp.asarray(t0_frame, dtype))
             )
             s0 = time.perf_counter()
-            new, peak, first, ls_peak, ls_first = _advance(
+            new, peak, first, ls_peak, ls_first = advance(
                 state, params, jnp.asarray(n, jnp.int32), limit, config=config
             )
             host = jax.device_get(new)
@@ -958,7 +778,7 @@ def run(
                 )
             # The level-set CFL number every substep reached (the step takes up to
             # solids.max_substeps level-set substeps itself; past that bound the surface is wrong).
-            ls_bad = host.levelset_cfl is not None and float(host.levelset_cfl) > _ls_limit(config)
+            ls_bad = host.levelset_cfl is not None and float(host.levelset_cfl) > levelset_limit(config)
             if int(ls_first) >= 0 or ls_bad:
                 at = int(ls_first) if int(ls_first) >= 0 else int(host.step) - 1
                 peak_ls = max(float(ls_peak), float(host.levelset_cfl))

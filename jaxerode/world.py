@@ -713,6 +713,7 @@ def rollout(
     chunk: int | None = None,
     observe=None,
     checkpoint: str = "auto",
+    schedule=None,
 ):
     """Take ``n_steps`` steps with ``lax.scan``; what reverse mode keeps is ``checkpoint``'s choice.
 
@@ -734,6 +735,11 @@ def rollout(
     Works under ``jax.jvp`` and ``jax.grad``. With ``observe(state) -> pytree`` also returns the
     stacked observations after every step.
 
+    With ``schedule`` (a :class:`jaxerode.timestep.Schedule` of ``n_steps`` entries) each step
+    takes its entry's ``dt`` and, where it starts a frame, the frame's start time, and inactive
+    entries take no step: the steps of a :class:`jaxerode.timestep.Plan`, as ``jaxerode run``
+    takes them. Without it every step takes ``state.dt``.
+
     Returns ``state`` or ``(state, observations)``.
     """
     checkpoint, chunk = checkpoint_plan(config, state, n_steps, chunk, checkpoint)
@@ -741,33 +747,44 @@ def rollout(
     advance = functools.partial(step, config=config)
     if checkpoint == "step":
         advance = jax.checkpoint(advance)
+    if schedule is not None and len(schedule) != n_steps:
+        raise ValueError(f"rollout: the schedule has {len(schedule)} entries for {n_steps} steps")
 
-    def one(s, _):
-        s = advance(s, params)
+    def one(s, entry):
+        if entry is None:
+            s = advance(s, params)
+        else:
+            # a padding entry keeps the state as it is (a cond: no step is computed for it)
+            s = jax.lax.cond(entry.active, lambda s: advance(s, params), lambda s: s, entry.enter(s))
         return s, obs_fn(s)
 
     # A plain scan: for "none", and for zero steps in every mode (nothing to checkpoint; the scan
     # gives the empty stack of observations).
     if checkpoint == "none" or n_steps == 0:
-        state, obs = jax.lax.scan(one, state, None, length=n_steps)
+        state, obs = jax.lax.scan(one, state, schedule, length=n_steps)
         return state if observe is None else (state, obs)
 
     # Nothing inside a chunk is saved: keeping the linear solves' results does not spare their
     # recomputation (lineax's derivative rule reads the solution it computed itself), and at
     # one field per solve and step it made memory grow with n_steps.
     def scan_steps(length):
-        return jax.checkpoint(lambda s: jax.lax.scan(one, s, None, length=length))
+        return jax.checkpoint(lambda s, xs: jax.lax.scan(one, s, xs, length=length))
 
-    def blocks(s, count):
-        return jax.lax.scan(lambda s, _: scan_steps(chunk)(s), s, None, length=count)
+    def blocks(s, count, xs):
+        return jax.lax.scan(lambda s, x: scan_steps(chunk)(s, x), s, xs, length=count)
 
     n_blocks, rest = divmod(n_steps, chunk)
+    head = tail = None
+    if schedule is not None:
+        cut = n_blocks * chunk
+        head = jax.tree.map(lambda x: x[:cut].reshape((n_blocks, chunk) + x.shape[1:]), schedule)
+        tail = jax.tree.map(lambda x: x[cut:], schedule)
     outs = []
     if n_blocks:
-        state, obs = blocks(state, n_blocks)
+        state, obs = blocks(state, n_blocks, head)
         outs.append(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), obs))
     if rest:
-        state, obs = scan_steps(rest)(state)
+        state, obs = scan_steps(rest)(state, tail)
         outs.append(obs)
     if observe is None:
         return state
