@@ -22,6 +22,26 @@ Cases:
   rollout (the loss), medians of ``--repeats`` rounds in which the three take turns, compile
   excluded: ``grad_over_forward_rev`` (``jax.grad``, target <= 3) and ``grad_over_forward_fwd``
   (``jax.jacfwd`` with n = 2 parameters, target <= 1 + n).
+* ``far_start``: one row per law (``law``: erosion k and tau_c of the flume, Arrhenius A and B of
+  the two baths, the tank's settling radius) at three truths spread over a decade around the
+  example's constants: from every sign combination of a factor-3 start and a factor-10 start of
+  each constant alone, ``share_recovered`` is the share of fits that end converged within the
+  law's tolerance (1%, 2%, 2%); target 1.0. ``iterations`` and ``wall_s`` are per fit (medians,
+  and the largest), ``failures`` lists the fits that did not recover. ``--laws`` picks laws.
+* ``coverage``: erosion k and tau_c of the flume at k = 0.03, tau_c = 1.0 from ``--seeds`` (20)
+  targets with 0.2 body cells of Gaussian noise, each fit started at 2x k and 0.5x tau_c with
+  the default screening of starts (``converged_share``: the share that says converged): ``coverage`` is the share of seeds whose 95%
+  intervals (1.96 standard errors) hold the truth, per constant and for both at once
+  (``coverage_each``, ``coverage_both``); target 0.85 to 1. ``coverage_profile``: the same of
+  the profile-likelihood intervals (``fitting.profile_intervals``), with their median width over
+  the standard errors' (``profile_over_wald_width``).
+* ``mesh_target``: one row per ``ndim``: a run of ``jaxerode run`` (2D: the flume eroding at
+  k = 0.012, tau_c = 0.8 with CFL substeps; 3D: the tablet of ``fitting.scenes.bath3d`` corroding
+  at A = 25), then fits from a start 3x away against its mesh (2D: the outline SVG, 3D: the
+  OBJ) as surface points: ``rel_err`` the largest relative error (target at most 0.02),
+  ``truth_in_se`` how many standard errors the truth lies away; the same from the run's frame
+  file (``*_levelset``) and, in 3D, from the mesh's distance on the body grid (``*_mesh_sdf``,
+  the earlier way). float32, as a user's run and fit.
 * ``long_rollout_memory``: the peak resident memory of a reverse-mode gradient through ``--mem-steps``
   steps (default 1000) of a 3D flume at 64^3 fluid cells with an eroding block, in a subprocess of
   its own. ``peak_rss_mb`` is that process's peak, compilation included (``rss_before_grad_mb``:
@@ -56,7 +76,16 @@ sys.path.insert(0, os.path.dirname(HERE))  # the repository root holds the fitti
 
 from common import emit, interleaved, load_avg, log, machine, peak_rss_mb
 
-CASES = ("erosion", "arrhenius", "settling", "gradient_cost", "long_rollout_memory")
+CASES = (
+    "erosion",
+    "arrhenius",
+    "settling",
+    "gradient_cost",
+    "far_start",
+    "coverage",
+    "mesh_target",
+    "long_rollout_memory",
+)
 QUICK = ("erosion", "arrhenius", "settling", "gradient_cost")
 TAG = "@@fitting-bench "
 MEMORY_TARGET_MB = 4096.0
@@ -150,6 +179,229 @@ def recovery(case: str, max_steps: int) -> dict:
         "solver": result.solver,
         "mode": result.mode,
     }
+
+
+# law -> (truths, tolerance)
+FAR_LAWS = {
+    "erosion": ([(0.008, 3.0), (0.02, 1.5), (0.06, 0.4)], 0.01),
+    "arrhenius": ([(20.0, 1500.0), (60.0, 2000.0), (200.0, 3000.0)], 0.02),
+    "settling": ([(4e-5,), (1e-4,), (2.5e-4,)], 0.02),
+}
+
+
+def _far_problem(law: str, truth: dict, start: dict):
+    from fitting import scenes
+    from fitting.problem import Joint, Problem
+
+    if law == "erosion":
+        scene = _cached_scene("flume")
+        return Problem(scene, start, [_synthetic(scene, truth, 0.2)])
+    if law == "arrhenius":
+        parts = []
+        for temperature in (300.0, 360.0):
+            scene = _cached_scene(f"bath{temperature:.0f}", lambda t=temperature: scenes.bath(t))
+            parts.append(Problem(scene, start, [_synthetic(scene, truth, 0.4)]))
+        return Joint(parts)
+    scene = _cached_scene("tank")
+    return Problem(scene, start, [_synthetic(scene, truth, 1.5)])
+
+
+@functools.cache
+def _cached_scene(name: str, make=None):
+    from fitting import scenes
+
+    raw = (
+        make()
+        if make is not None
+        else {"flume": lambda: scenes.flume(steps=20), "tank": lambda: scenes.tank(steps=30)}[name]()
+    )
+    return scenes.parse(raw)
+
+
+def _far_starts(truth: dict) -> list[dict]:
+    import itertools
+
+    names = list(truth)
+    out = [
+        dict(zip(names, (truth[n] * f for n, f in zip(names, fs))))
+        for fs in itertools.product((3.0, 1 / 3), repeat=len(names))
+    ]
+    for n, f in itertools.product(names, (10.0, 0.1)):
+        out.append({**truth, n: truth[n] * f})
+    return out
+
+
+def far_start(law: str, max_steps: int) -> dict:
+    """Recovery from far starts at three truths (see the module docstring)."""
+    _x64()
+    from fitting import solve
+
+    truths, tol = FAR_LAWS[law]
+    names = {
+        "erosion": ("erosion.k", "erosion.tau_c"),
+        "arrhenius": ("acid.A", "acid.B"),
+        "settling": ("sediment.radius",),
+    }[law]
+    fits, failures = [], []
+    for values in truths:
+        truth = dict(zip(names, values))
+        starts = _far_starts(truth)
+        # one problem per truth: its transforms do not depend on the start, so the fits from
+        # every start share one compilation (as a user's fits of one experiment do)
+        problem = _far_problem(law, truth, starts[0])
+        for start in starts:
+            t0 = time.perf_counter()
+            theta0 = problem.parameters.theta(start)
+            result = solve.fit(problem, "levenberg_marquardt", max_steps=max_steps, theta0=theta0)
+            rel = max(abs(float(result.values[k]) / v - 1) for k, v in truth.items())
+            ok = result.converged and rel < tol
+            fits.append((ok, result.iterations, time.perf_counter() - t0))
+            if not ok:
+                failures.append(
+                    {"truth": truth, "start": start, "rel_err": rel, "reason": result.reason[:200]}
+                )
+            log(
+                f"  {law} truth {truth} start {start}: rel_err {rel:.2e} {'ok' if ok else 'FAILED'} ({fits[-1][2]:.0f} s)"
+            )
+    its = [f[1] for f in fits]
+    walls = [f[2] for f in fits]
+    return {
+        "law": law,
+        "share_recovered": sum(f[0] for f in fits) / len(fits),
+        "fits": len(fits),
+        "tolerance": tol,
+        "iterations_median": statistics.median(its),
+        "iterations_max": max(its),
+        "wall_s_median": round(statistics.median(walls), 2),
+        "wall_s_max": round(max(walls), 2),
+        "failures": failures,
+    }
+
+
+def coverage(seeds: int, max_steps: int) -> dict:
+    """Interval coverage on noisy targets (see the module docstring)."""
+    _x64()
+    import numpy as np
+
+    from fitting import solve
+    from fitting.problem import Problem
+    from fitting.targets import Target
+
+    scene = _cached_scene("flume")
+    truth = {"erosion.k": 0.03, "erosion.tau_c": 1.0}
+    clean = _synthetic(scene, truth, 0.2)
+    h = float(np.min(np.asarray(scene.state.bodies.spacing[0])))
+    hits = {k: 0 for k in truth}
+    both, ratios = 0, {k: [] for k in truth}
+    # started away from the truth (twice k, half tau_c), with the default screening of starts
+    start = {"erosion.k": 0.06, "erosion.tau_c": 0.5}
+    problem = Problem(scene, start, [clean])
+    profile_hits = {k: 0 for k in truth}
+    converged = 0
+    widths = {k: [] for k in truth}
+    for seed in range(seeds):
+        noisy = clean.data + 0.2 * h * np.random.default_rng(seed).normal(size=clean.data.shape)
+        seeded = problem.retarget([Target(0.2, 0, "sdf", noisy)])
+        result = solve.fit(seeded, max_steps=max_steps)
+        converged += result.converged
+        inside = {k: abs(result.values[k] - v) <= 1.96 * result.standard_errors[k] for k, v in truth.items()}
+        for k in truth:
+            hits[k] += inside[k]
+            ratios[k].append((result.values[k] - truth[k]) / result.standard_errors[k])
+        both += all(inside.values())
+        intervals, _ = solve.profile_intervals(seeded, result)
+        for k, (lo, hi) in intervals.items():
+            profile_hits[k] += lo <= truth[k] <= hi
+            widths[k].append((hi - lo) / (2 * 1.96 * result.standard_errors[k]))
+        log(f"  seed {seed}: {result.values} standard errors {result.standard_errors} profile {intervals}")
+    return {
+        "coverage": min(hits.values()) / seeds,
+        "coverage_each": {k: v / seeds for k, v in hits.items()},
+        "coverage_both": both / seeds,
+        "converged_share": converged / seeds,
+        "coverage_profile": min(profile_hits.values()) / seeds,
+        "coverage_profile_each": {k: v / seeds for k, v in profile_hits.items()},
+        "profile_over_wald_width": {k: float(np.median(v)) for k, v in widths.items()},
+        "seeds": seeds,
+        "noise_cells": 0.2,
+        "z_std": {k: float(np.std(v)) for k, v in ratios.items()},
+        "z_mean": {k: float(np.mean(v)) for k, v in ratios.items()},
+    }
+
+
+def _run_scene(folder: str, raw: dict):
+    """``jaxerode run`` of the scene dict ``raw`` in ``folder``: the parsed scene and the run's folder."""
+    from fitting import report
+    from jaxerode import cli
+    from jaxerode import scene as sc
+
+    path = os.path.join(folder, "scene.toml")
+    with open(path, "w") as f:
+        f.write(report.dumps_toml(raw))
+    if cli.main(["run", path, "--out", os.path.join(folder, "run")]) != 0:
+        raise RuntimeError(f"jaxerode run {path} failed")
+    return sc.load_scene(path), os.path.join(folder, "run")
+
+
+def mesh_target(ndim: int, max_steps: int) -> dict:
+    """Recovery from the mesh a run wrote (see the module docstring)."""
+    import tempfile
+
+    from fitting import scenes, solve
+    from fitting.problem import Problem
+    from fitting.targets import Target
+
+    with tempfile.TemporaryDirectory() as folder:
+        if ndim == 2:
+            truth = {"erosion.k": 0.012, "erosion.tau_c": 0.8}
+            raw = scenes.flume(steps=20, k=0.012, tau_c=0.8)
+            raw["time"] = {"frames": 2, "frame_dt": 0.1}
+            start = {"erosion.k": 0.036, "erosion.tau_c": 0.8 / 3}
+        else:
+            truth = {"acid.A": 25.0}
+            raw = scenes.bath3d(steps=10, A=25.0)
+            raw["time"] = {"frames": 2, "frame_dt": 0.1, "dt": 0.02}
+            start = {"acid.A": 75.0}
+        t0 = time.perf_counter()
+        scene, run = _run_scene(folder, raw)
+        run_s = time.perf_counter() - t0
+        bodies = scene.state.bodies
+        g = scene.config.grid
+        domain = (tuple(g.origin), tuple(o + n * h for o, n, h in zip(g.origin, g.shape, g.spacing)))
+        frame = os.path.join(run, "frames", "frame_00002.npz")
+        mesh = (
+            os.path.join(run, "contours", "frame_0002.svg")
+            if ndim == 2
+            else os.path.join(run, "meshes", "metal_0002.obj")
+        )
+        targets = {
+            "mesh": Target.from_file(mesh, 0.2, bodies, 0, bounds=domain),
+            "levelset": Target.from_file(frame, None, bodies, 0, body=scene.bodies[0].name),
+        }
+        if ndim == 3:  # the earlier way: the mesh's distance on the body grid
+            targets["mesh_sdf"] = Target.from_file(mesh, 0.2, bodies, 0, mesh_as="sdf")
+        row = {"ndim": ndim, "truth": truth, "start": start, "run_s": round(run_s, 1)}
+        for name, target in targets.items():
+            problem = Problem(scene, start, [target])
+            result = solve.fit(problem, max_steps=max_steps)
+            rel = max(abs(float(result.values[k]) / v - 1) for k, v in truth.items())
+            se = result.standard_errors or {}
+            z = max((abs(result.values[k] - v) / se[k] for k, v in truth.items() if se.get(k)), default=None)
+            key = "" if name == "mesh" else f"_{name}"
+            row.update(
+                {
+                    f"rel_err{key}": rel,
+                    f"converged{key}": result.converged,
+                    f"truth_in_se{key}": z,
+                    f"iterations{key}": result.iterations,
+                    f"wall_s{key}": round(result.wall_s, 1),
+                }
+            )
+            if name == "mesh":
+                row["points"] = len(target.data)
+                row["reason"] = result.reason[:200]
+            log(f"  {ndim}D {name}: rel_err {rel:.2e} converged {result.converged} ({result.wall_s:.0f} s)")
+    return row
 
 
 def gradient_cost(steps: int, repeats: int) -> dict:
@@ -345,6 +597,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mem-steps", default="1000", help="comma-separated step counts of long_rollout_memory")
     ap.add_argument("--mem-timeout", type=float, default=3600.0, help="seconds per long_rollout_memory run")
     ap.add_argument("--chunk", type=int, default=None, help="checkpoint interval of long_rollout_memory")
+    ap.add_argument("--laws", default="erosion,arrhenius,settling", help="laws of far_start")
+    ap.add_argument("--seeds", type=int, default=20, help="noise seeds of coverage")
     ap.add_argument("--child-memory", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_memory:
@@ -360,9 +614,17 @@ def main(argv=None) -> int:
     failed = 0
     t_all = time.perf_counter()
     for case in cases:
-        runs = [int(s) for s in args.mem_steps.split(",")] if case == "long_rollout_memory" else [None]
+        if case == "long_rollout_memory":
+            runs = [int(s) for s in args.mem_steps.split(",")]
+        elif case == "far_start":
+            runs = [x.strip() for x in args.laws.split(",")]
+        elif case == "mesh_target":
+            runs = [2, 3]
+        else:
+            runs = [None]
         for steps in runs:
-            log(f"[fitting bench] {case}{'' if steps is None else f' {steps} steps'} ...")
+            what = {"far_start": f" {steps}", "mesh_target": f" {steps}D"}.get(case, f" {steps} steps")
+            log(f"[fitting bench] {case}{'' if steps is None else what} ...")
             row = {"case": case, "load_avg_1min_before": load_avg()}
             t0 = time.perf_counter()
             _compile_times.update(dict.fromkeys(_compile_times, 0.0))
@@ -371,6 +633,12 @@ def main(argv=None) -> int:
                     row.update(recovery(case, args.max_steps))
                 elif case == "gradient_cost":
                     row.update(gradient_cost(args.grad_steps, repeats))
+                elif case == "far_start":
+                    row.update(far_start(steps, args.max_steps))
+                elif case == "coverage":
+                    row.update(coverage(args.seeds, args.max_steps))
+                elif case == "mesh_target":
+                    row.update(mesh_target(steps, args.max_steps))
                 else:
                     row.update(long_rollout_memory(steps, args.mem_timeout, args.chunk))
             except Exception as e:  # report and go on with the other cases

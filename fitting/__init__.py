@@ -4,6 +4,7 @@ jaxerode: it imports the core, never the reverse).
     Problem(scene, free, targets)   the rollout from the scene's start to the target times
     Target, Camera                  shapes (meshes, arrays) and silhouettes (PNG + camera)
     fit(problem, solver, mode)      optimistix least squares or minimisers, step by step
+    profile_intervals(problem, r)   profile-likelihood intervals of a few-constant fit
     Joint([...])                    several experiments sharing the free constants
     simulate_at(scene, values, t)   the bodies at t with given constants (synthetic targets)
 
@@ -12,7 +13,7 @@ See docs/fitting.md.
 
 from .free import FreeParameter, Parameters, available
 from .problem import Joint, Problem, Regulariser, fixed_dt, simulate_at
-from .solve import SOLVERS, FitError, FitResult, fit
+from .solve import SOLVERS, FitError, FitResult, fit, profile_intervals
 from .targets import Camera, Target, load_silhouette
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "available",
     "fit",
     "fixed_dt",
+    "profile_intervals",
     "simulate_at",
     "load_silhouette",
 ]

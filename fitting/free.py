@@ -1,14 +1,23 @@
-"""Free parameters named by their scene path, with transforms that keep them valid.
+"""Free parameters named by their scene path, with ranges and transforms that keep them valid.
 
 A free parameter is a constant (or a whole map) of ``jaxerode.world.Params`` picked by the key
 path a user writes in a scene file: ``bodies.rock.erosion.k``, ``acid.B``, ``sediment.radius``,
 ``bodies.rock.erosion.tau_c_map``. The optimiser works on an unconstrained vector ``theta``; each
 parameter maps its slice of ``theta`` to physical units through its transform:
 
-* ``log``: ``x = x0 exp(theta)`` for positive constants (the default for rates, stresses, radii),
-  so ``theta = 0`` at the start and a step of 0.1 is a 10% change whatever the units;
+* ``log`` (the default for positive constants): within a range ``[lo, hi]``,
+  ``log x = log lo + (log hi - log lo) sigmoid(theta)``, so that no step leaves the range and
+  steps are relative changes whatever the units; without a range ``x = exp(theta)``;
 * ``bounded``: ``x = lo + (hi - lo) sigmoid(theta)`` for a constant between two bounds;
-* ``linear``: ``x = x0 + scale theta`` (``scale = |x0|`` or 1), for constants of either sign.
+* ``linear``: ``x = x0 + scale theta`` (``scale = |x0|`` or 1, ``x0`` the start), for constants
+  of either sign.
+
+The start is a value of ``theta`` (``Parameters.theta()``), not a constant of the transform, so
+fits from other starts share one compiled program. Every positive constant has a default range
+(:func:`default_range`, SI units: wide physical limits, not a guess at the answer); a start
+outside it widens it to a factor of 1000 around the start, for scenes in other units. The
+``bounds`` of a free parameter's spec, or the command line's ``--range NAME=LO:HI``, set others.
+A fit whose answer lies at the edge of its range says so instead of claiming convergence.
 
 A shorthand without ``bodies.<name>.`` (``erosion.k``, ``acid.A``) sets the constant of every body
 that has the law, as one shared value. ``settling.*`` is another name for ``sediment.*``.
@@ -17,6 +26,7 @@ that has the law, as one shared value. ``settling.*`` is another name for ``sedi
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import equinox as eqx
@@ -29,36 +39,69 @@ from jaxerode.world import Params
 
 TRANSFORMS = ("log", "bounded", "linear")
 
-# (law, constant) -> (default transform, default bounds or None, unit text); per-body constants.
+# (law, constant) -> (default transform, default range (SI), unit text); per-body constants.
 _BODY_LAWS = {
     "erosion": {
-        "k": ("log", None, "(length/time)/stress^a"),
-        "K": ("log", None, "stress time^m"),
-        "m": ("log", None, "1"),
-        "a": ("log", None, "1"),
-        "tau_c": ("log", None, "stress"),
+        "k": ("log", (1e-9, 1e2), "(length/time)/stress^a"),
+        "K": ("log", (1e-6, 1e6), "stress time^m"),
+        "m": ("log", (0.05, 3.0), "1"),
+        "a": ("log", (0.2, 5.0), "1"),
+        "tau_c": ("log", (1e-4, 1e4), "stress"),
+        # unbounded: a bounded map slowed art direction's L-BFGS (IoU 0.84 against 0.95 in 60 steps)
         "tau_c_map": ("log", None, "stress, per body cell"),
     },
     "acid": {
-        "A": ("log", None, "length/time"),
-        "B": ("log", None, "temperature"),
-        "molar_mass": ("log", None, "mass/mole"),
+        "A": ("log", (1e-12, 1e12), "length/time"),
+        "B": ("log", (1.0, 1e6), "temperature"),
+        "molar_mass": ("log", (1e-4, 1e3), "mass/mole"),
         "etch": ("bounded", (0.0, 0.5), "1"),
     },
 }
 _ACID_GLOBAL = {
     "heat": ("linear", None, "energy/mole"),
-    "heat_capacity": ("log", None, "energy/(volume temperature)"),
-    "temperature": ("log", None, "temperature"),
+    "heat_capacity": ("log", (1e-3, 1e9), "energy/(volume temperature)"),
+    "temperature": ("log", (1.0, 1e5), "temperature"),
 }
 _SEDIMENT = {
-    "radius": ("log", None, "length"),
-    "particle_density": ("log", None, "mass/length^3"),
-    "fluid_density": ("log", None, "mass/length^3"),
-    "viscosity": ("log", None, "mass/(length time)"),
+    "radius": ("log", (1e-7, 1e-1), "length"),
+    "particle_density": ("log", (1.0, 1e5), "mass/length^3"),
+    "fluid_density": ("log", (1e-2, 1e5), "mass/length^3"),
+    "viscosity": ("log", (1e-7, 1e3), "mass/(length time)"),
     "c_max": ("bounded", (0.0, 1.0), "1"),
-    "n": ("log", None, "1"),
+    "n": ("log", (0.1, 20.0), "1"),
 }
+_FIELD = ("log", (1e-12, 1e6), "length^2/time")
+_FLUID = {
+    "viscosity": ("log", (1e-12, 1e6), "length^2/time"),
+    "buoyancy_density": ("log", None, "1/[field]"),
+    "buoyancy_temperature": ("log", None, "1/[temperature]"),
+}
+# A start outside a default range widens it to this factor either side of the start.
+_WIDEN = 1e3
+
+
+def default_range(name: str):
+    """The default range ``(lo, hi)`` (SI units) of the free parameter ``name``, or None."""
+    return _defaults(name.strip().split("."))[1]
+
+
+def _defaults(parts):
+    """(transform, range, unit) of a free-parameter name split at its dots."""
+    if parts and parts[0] == "settling":
+        parts = ["sediment"] + parts[1:]
+    if len(parts) == 4 and parts[0] == "bodies" and parts[2] in _BODY_LAWS:
+        return _BODY_LAWS[parts[2]][parts[3]]
+    if len(parts) == 2 and parts[0] in _BODY_LAWS and parts[1] in _BODY_LAWS[parts[0]]:
+        return _BODY_LAWS[parts[0]][parts[1]]
+    if len(parts) == 2 and parts[0] == "acid":
+        return _ACID_GLOBAL[parts[1]]
+    if len(parts) == 2 and parts[0] == "sediment":
+        return _SEDIMENT[parts[1]]
+    if parts[0] == "bodies" and parts[-1] == "speed":
+        return ("linear", None, "length/time")
+    if parts[0] == "fields":
+        return _FIELD
+    return _FLUID[parts[1]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +114,8 @@ class FreeParameter:
         shape: the shape of its physical value (``()`` or the body grid's shape).
         start: its start value in physical units (numpy).
         transform: ``"log"``, ``"bounded"`` or ``"linear"``.
-        bounds: ``(lo, hi)`` for ``"bounded"``.
+        bounds: the range ``(lo, hi)`` (physical units) of ``"log"`` (None: unbounded) and
+            ``"bounded"``.
         unit: the physical unit, for reports.
         get: ``Params -> value`` (its current value, physical units).
         put: ``(Params, value) -> Params``.
@@ -89,42 +133,77 @@ class FreeParameter:
     put: Callable
     mask: np.ndarray | None = None
 
+    def _unit_interval(self, x, log):
+        """Where ``x`` lies in the range, in [0, 1] (of ``log x`` for the log transform)."""
+        lo, hi = self.bounds
+        if log:
+            return (np.log(x) - math.log(lo)) / (math.log(hi) - math.log(lo))
+        return (x - lo) / (hi - lo)
+
     def to_physical(self, theta):
-        """Physical value (units of ``unit``) from this parameter's slice of ``theta``."""
+        """Physical value (units of ``unit``) from this parameter's slice of ``theta``. Only the
+        linear transform reads the start value, so that fits of the same problem from other
+        starts share one compiled program."""
         theta = jnp.reshape(theta, self.shape)
-        x0 = jnp.asarray(self.start, theta.dtype)
-        if self.transform == "log":
-            return x0 * jnp.exp(theta)
-        if self.transform == "bounded":
+        if self.transform == "log" and self.bounds is None:
+            return jnp.exp(theta)
+        if self.transform in ("log", "bounded"):
             lo, hi = self.bounds
-            return lo + (hi - lo) * jax.nn.sigmoid(theta + jnp.asarray(self._logit0(), theta.dtype))
+            p = jax.nn.sigmoid(theta)
+            if self.transform == "log":
+                return jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * p)
+            return lo + (hi - lo) * p
+        x0 = jnp.asarray(self.start, theta.dtype)
         scale = jnp.where(jnp.abs(x0) > 0, jnp.abs(x0), 1.0)
         return x0 + scale * theta
 
-    def _logit0(self):
-        lo, hi = self.bounds
-        p = np.clip((np.asarray(self.start, float) - lo) / (hi - lo), 1e-6, 1 - 1e-6)
-        return np.log(p / (1 - p))
+    def to_theta_traced(self, x):
+        """The slice of ``theta`` (shaped like ``x``) that gives the physical ``x``: the inverse of
+        ``to_physical``, traceable (values outside the range give infinities or NaN)."""
+        if self.transform == "log" and self.bounds is None:
+            return jnp.log(x)
+        if self.transform in ("log", "bounded"):
+            lo, hi = self.bounds
+            if self.transform == "log":
+                q = (jnp.log(x) - math.log(lo)) / (math.log(hi) - math.log(lo))
+            else:
+                q = (x - lo) / (hi - lo)
+            return jnp.log(q / (1 - q))
+        x0 = jnp.asarray(self.start, x.dtype)
+        scale = jnp.where(jnp.abs(x0) > 0, jnp.abs(x0), 1.0)
+        return (x - x0) / scale
 
     def to_theta(self, value) -> np.ndarray:
         """The slice of ``theta`` (flat numpy) that gives the physical ``value``."""
         x = np.broadcast_to(np.asarray(value, float), self.shape)
-        x0 = np.asarray(self.start, float)
-        if self.transform == "log":
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = np.log(x / x0)
-        elif self.transform == "bounded":
-            lo, hi = self.bounds
-            p = np.clip((x - lo) / (hi - lo), 1e-12, 1 - 1e-12)
-            t = np.log(p / (1 - p)) - self._logit0()
-        else:
-            scale = np.where(np.abs(x0) > 0, np.abs(x0), 1.0)
-            t = (x - x0) / scale
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if self.transform == "log" and self.bounds is None:
+                t = np.log(x)
+            elif self.transform in ("log", "bounded"):
+                p = self._unit_interval(x, self.transform == "log")
+                t = np.log(p / (1 - p))
+            else:
+                x0 = np.asarray(self.start, float)
+                scale = np.where(np.abs(x0) > 0, np.abs(x0), 1.0)
+                t = (x - x0) / scale
         if not np.all(np.isfinite(t)):
+            where = f" range {self.bounds!r} of its" if self.bounds else " its"
             raise ValueError(
-                f"free parameter {self.name}: {value!r} is outside its {self.transform} transform"
+                f"free parameter {self.name}: {value!r} is outside the{where} {self.transform} transform"
             )
         return t.reshape(-1)
+
+    def at_bound(self, value, tol: float = 1e-3) -> str | None:
+        """``"lower"`` or ``"upper"`` where ``value`` (physical) lies within ``tol`` of the range's
+        width (in log for the log transform) of that end of its range, else None."""
+        if self.bounds is None or self.transform == "linear":
+            return None
+        p = self._unit_interval(np.asarray(value, float), self.transform == "log")
+        if np.any(p <= tol):
+            return "lower"
+        if np.any(p >= 1 - tol):
+            return "upper"
+        return None
 
 
 def _check_start(name, start, transform, bounds):
@@ -189,6 +268,14 @@ def _set_per_body(get_all, slots, shape):
         return eqx.tree_at(get_all, params, arr.at[idx].set(v))
 
     return get, put
+
+
+def canonical(name: str) -> str:
+    """The scene path a free parameter's ``name`` stands for (``settling.*`` is ``sediment.*``)."""
+    parts = name.strip().split(".")
+    if parts and parts[0] == "settling":
+        parts = ["sediment"] + parts[1:]
+    return ".".join(parts)
 
 
 def resolve(
@@ -266,7 +353,7 @@ def resolve(
         current = float(np.asarray(p.body_speed)[slot])
     elif parts[0] == "fields":
         field = parts[1]
-        default_transform, default_bounds, unit = "log", None, "length^2/time"
+        default_transform, default_bounds, unit = _FIELD
 
         def get(q, f=field):
             return q.kappa[f]
@@ -277,15 +364,7 @@ def resolve(
         current = float(p.kappa[field])
     else:  # fluid.*
         attr = parts[1]
-        default_transform, default_bounds, unit = (
-            "log",
-            None,
-            {
-                "viscosity": "length^2/time",
-                "buoyancy_density": "1/[field]",
-                "buoyancy_temperature": "1/[temperature]",
-            }[attr],
-        )
+        default_transform, default_bounds, unit = _FLUID[attr]
         get = lambda q, a=attr: getattr(q, a)
         put = lambda q, v, a=attr: eqx.tree_at(
             lambda r: getattr(r, a), q, jnp.asarray(v, getattr(q, a).dtype)
@@ -296,11 +375,41 @@ def resolve(
         raise ValueError(
             f"free parameter {name}: transform must be one of {', '.join(TRANSFORMS)}, got {transform!r}"
         )
-    bounds = tuple(float(b) for b in (bounds or default_bounds or ())) or None
-    if transform == "bounded" and bounds is None:
-        raise ValueError(f"free parameter {name}: the bounded transform needs bounds (lo, hi)")
     x0 = np.broadcast_to(np.asarray(current if start is None else start, float), shape).copy()
-    _check_start(canonical, x0, transform, bounds)
+    given = bounds is not None
+    if given:
+        try:
+            bounds = tuple(float(b) for b in bounds)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"free parameter {name}: the range must be two numbers lo, hi, got {bounds!r}"
+            ) from None
+        if (
+            len(bounds) != 2
+            or not (math.isfinite(bounds[0]) and math.isfinite(bounds[1]))
+            or not bounds[0] < bounds[1]
+        ):
+            raise ValueError(
+                f"free parameter {name}: the range must be two finite numbers lo < hi, got {bounds!r}"
+            )
+    elif transform == default_transform:
+        bounds = default_bounds
+    if transform == "linear":
+        bounds = None
+    if transform == "bounded" and bounds is None:
+        raise ValueError(f"free parameter {name}: the bounded transform needs a range (lo, hi)")
+    if transform == "log" and bounds is not None and bounds[0] <= 0:
+        raise ValueError(f"free parameter {name}: the log transform needs a positive range, got {bounds!r}")
+    _check_start(canonical, x0, transform, None if transform == "log" else bounds)
+    if transform == "log" and bounds is not None:
+        lo, hi = float(np.min(x0)), float(np.max(x0))
+        if not given and (lo <= bounds[0] or hi >= bounds[1]):
+            # another system of units: a range of its own around the start
+            bounds = (min(bounds[0], lo / _WIDEN), max(bounds[1], hi * _WIDEN))
+        elif lo <= bounds[0] or hi >= bounds[1]:
+            raise ValueError(
+                f"free parameter {name}: the start value {describe(x0)} is not inside the range {bounds!r}"
+            )
     size = int(np.prod(shape)) if shape else 1
     return FreeParameter(canonical, size, shape, x0, transform, bounds, unit, get, put, mask)
 
@@ -345,7 +454,12 @@ class Parameters:
 
     def theta(self, values: dict | None = None) -> np.ndarray:
         """Flat ``theta`` for physical ``values`` (name -> value; the start values where missing)."""
-        values = values or {}
+        values = {canonical(k): v for k, v in (values or {}).items()}
+        unknown = sorted(set(values) - set(self.names))
+        if unknown:
+            raise ValueError(
+                f"Parameters.theta: {', '.join(unknown)} not free (free: {', '.join(self.names)})"
+            )
         parts = [f.to_theta(values.get(f.name, f.start)) for f in self.items]
         return np.concatenate(parts) if parts else np.zeros(0)
 

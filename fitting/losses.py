@@ -230,6 +230,19 @@ def surface_residual(
     return jnp.concatenate([a.ravel(), b.ravel()])
 
 
+def points_residual(phi_local, bodies: B.Bodies, slot: int, points_world, areas):
+    """The body's signed distance (``phi_local``, the slot's level set, LOCAL units) at the target
+    surface's ``points_world`` (``(P, d)``, WORLD length), in WORLD length, times
+    ``sqrt(areas / sum(areas))``: its squared sum is the mean squared distance over the target
+    surface, 0 where the simulated surface passes through every point. Exact for a mesh of the
+    simulated shape itself: the multilinear sampler is linear along grid edges, where marching
+    cubes puts its vertices."""
+    one = _one_body(bodies, slot, jnp.asarray(phi_local, bodies.phi.dtype))
+    pts = jnp.asarray(points_world, one.phi.dtype)
+    w = jnp.asarray(areas, one.phi.dtype)
+    return B.sample(one, pts, "phi")[0] * jnp.sqrt(w / jnp.sum(w))
+
+
 def target_surface_points(target_sdf, bodies: B.Bodies, slot: int, with_areas: bool = False):
     """Points on the zero level of ``target_sdf`` (body ``slot``'s grid, LOCAL units), in WORLD
     coordinates: ``(P, d)`` numpy (host side, not differentiable).
@@ -268,6 +281,14 @@ def target_surface_points(target_sdf, bodies: B.Bodies, slot: int, with_areas: b
 
 # ---------------------------------------------------------------------------------------------
 # Regularisers for fitted maps.
+
+
+def pseudo_huber(r, delta):
+    """Residuals whose squares sum to the pseudo-Huber loss ``2 delta^2 (sqrt(1 + (r/delta)^2) - 1)``:
+    ``r * sqrt(2 / (1 + sqrt(1 + (r / delta)^2)))``, about ``r`` where ``|r| << delta`` and growing
+    like ``sqrt(2 delta |r|)`` beyond it, smooth everywhere (``delta`` in the units of ``r``)."""
+    r = jnp.asarray(r)
+    return r * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + (r / delta) ** 2)))
 
 
 def smoothness_residual(field, spacing):

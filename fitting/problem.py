@@ -1,8 +1,14 @@
 """A fitting problem: a scene, its free parameters, targets at times, and the differentiable
 rollout and residuals between them.
 
-The rollout is ``jaxerode.rollout`` from the scene's initial state with a fixed step ``dt``, one
-segment per target time. By default no step is recomputed where all the steps' intermediates fit
+The rollout is ``jaxerode.rollout`` from the scene's initial state, one segment per target time,
+taking the steps that ``jaxerode run`` takes: the :class:`jaxerode.timestep.Plan` of the scene at
+the current constants (the substeps of each frame, from the same stability bounds), laid out as a
+:class:`jaxerode.timestep.Schedule` that the rollout reads as data. At the constants a run used,
+the fit's rollout is that run's, so a frame the run wrote is matched to round-off. Constants that
+move a bound (the settling radius, an erosion or acid rate) change the plan: :meth:`Problem.replan`
+finds it again between solver iterations, outside differentiation, and a plan of more steps than
+the compiled rollout holds recompiles it with room to spare. By default no step is recomputed where all the steps' intermediates fit
 ``jaxerode.world.AUTO_BYTES``; past that each segment is checkpointed every ``chunk`` steps, so
 reverse-mode memory grows with ``steps / chunk + chunk`` states rather than ``steps``. It runs
 under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt linearise with by
@@ -12,6 +18,7 @@ differentiated inner loop; topology changes are not part of it.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -23,8 +30,7 @@ import numpy as np
 import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import scene as sc
-from jaxerode import simulate
-from jaxerode import world
+from jaxerode import timestep, world
 from jaxerode.world import CHECKPOINTS, choices
 
 from . import losses
@@ -35,12 +41,15 @@ RESIDUALS = ("sdf", "occupancy", "surface", "silhouette")
 
 
 def fixed_dt(scene: sc.Scene) -> float:
-    """The step (s) a fit uses: ``time.dt`` when the scene fixes it, else the step the first frame
-    of ``jaxerode run`` would take (the CFL choice on the initial state)."""
+    """The first step (s) ``jaxerode run`` takes on ``scene``: ``time.dt`` when the scene fixes it,
+    else the first frame's CFL choice on the initial state."""
     if scene.dt is not None:
         return float(scene.dt)
-    speed = simulate.speed_bound(scene.config, scene.state, scene.params)
-    return scene.frame_dt / simulate.substeps(scene, speed)
+    return scene.frame_dt / timestep.frame_substeps(scene, scene.state)
+
+
+# A plan that outgrows the compiled rollout gets this much room (recompiling once, not each time).
+_ROOM = 1.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,9 +82,9 @@ def _chunk(steps: int) -> int:
 class _Objective:
     """``loss = 0.5 |residuals|^2`` and its jitted form, shared by Problem and Joint."""
 
-    def loss(self, theta):
+    def loss(self, theta, args=None):
         """``0.5 |residuals|^2`` (a scalar, for minimisers)."""
-        r = self.residuals(theta)
+        r = self.residuals(theta, args)
         return 0.5 * jnp.sum(r * r)
 
     def jitted_residuals(self, theta):
@@ -85,7 +94,7 @@ class _Objective:
         if not hasattr(self, "_jres"):
             self._jres = jax.jit(self.residuals_of)
         theta = jnp.asarray(theta)
-        return self._jres(self.jitted_simulate(theta), theta)
+        return self._jres(self.jitted_simulate(theta), theta, self.data)
 
     def jitted_loss(self, theta):
         """``loss`` from ``jitted_residuals`` (a fit's start)."""
@@ -102,7 +111,8 @@ class Problem(_Objective):
         targets: one or more targets, each at its own time (s).
         residual: how a shape target is compared: ``"sdf"`` (narrow-band signed-distance
             difference), ``"occupancy"`` (smoothed occupancy), ``"surface"`` (two-sided surface
-            residual). Silhouette targets always use the silhouette residual.
+            residual). Silhouette targets always use the silhouette residual,
+            and "points" targets (a mesh's vertices) the body's distance at the points.
         band: narrow band of the SDF residual, in body cells.
         width: smoothing width of occupancies and silhouettes, in body cells.
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``; unused with ``"none"``).
@@ -113,6 +123,10 @@ class Problem(_Objective):
         dt: the step (s); default ``fixed_dt(scene)``.
         regularisers: penalties on free maps.
         samples: points per pixel ray of a 3D silhouette.
+        robust: the scale (the residual's units: body cells for distances) of a pseudo-Huber
+            loss for noisy or scanned targets: residual entries much larger than it count
+            linearly, not squared, so that a few outliers do not pull the fit; 0 (the default)
+            is plain least squares.
     """
 
     def __init__(
@@ -128,6 +142,7 @@ class Problem(_Objective):
         regularisers=(),
         samples: int = 48,
         checkpoint: str = "auto",
+        robust: float = 0.0,
     ):
         if residual not in RESIDUALS:
             raise ValueError(f"residual must be one of {', '.join(RESIDUALS)}, got {residual!r}")
@@ -135,24 +150,43 @@ class Problem(_Objective):
             raise ValueError(f"scene {scene.name!r} has no [[bodies]]: there is no shape to fit")
         self.scene = scene
         self.parameters: Parameters = parameters(scene, free)
+        # the solver's compiled steps (fitting.solve), shared with retarget's copies
+        self._compiled_solver_steps = {}
         targets = tuple(sorted(targets, key=lambda t: t.time))
         if not targets:
             raise ValueError("a fit needs at least one target")
-        self.dt = fixed_dt(scene) if dt is None else float(dt)
-        if not self.dt > 0:
-            raise ValueError(f"dt must be positive, got {self.dt!r}")
-        steps = []
+        if dt is not None:
+            if not float(dt) > 0:
+                raise ValueError(f"dt must be positive, got {dt!r}")
+            scene = dataclasses.replace(scene, dt=float(dt))
+            self.scene = scene
+        # The plan's unit is the scene's frame; with a fixed step, targets between frames make
+        # every step a frame of its own (the same steps, each started at its exact time).
+        unit = scene.frame_dt
+        if scene.dt is not None and not all(_multiple(t.time, unit) for t in targets):
+            unit = float(scene.dt)
+        self._unit = dataclasses.replace(scene, frame_dt=unit)
+        frames = []
         for t in targets:
-            n = t.time / self.dt
-            if t.time <= 0 or abs(n - round(n)) > 1e-6 * max(1.0, n):
+            if t.time <= 0 or not _multiple(t.time, unit):
+                what = "time.frame_dt" if unit == scene.frame_dt else "the step time.dt"
                 raise ValueError(
-                    f"target at time {t.time:g} s: must be a positive multiple of the step dt = {self.dt:g} s"
+                    f"target at time {t.time:g} s: must be a positive multiple of {what} = {unit:g} s "
+                    "(the times jaxerode run writes frames at)"
                 )
-            steps.append(round(n))
+            frames.append(round(t.time / unit))
         self.targets = targets
-        self.steps = tuple(steps)
+        self.frames = tuple(frames)
+        self._state0 = scene.state
+        self._capacity = None
+        self.plan = None
+        # the start's plan: its constants may need more steps than the scene's own
+        self._set_plan(timestep.plan(self._unit, self.params(self.theta0()), max(frames)))
         self.residual = residual
         self.band, self.width, self.samples = float(band), float(width), int(samples)
+        if not (math.isfinite(float(robust)) and float(robust) >= 0):
+            raise ValueError(f"robust must be a scale >= 0 (0: plain least squares), got {robust!r}")
+        self.robust = float(robust)
         self.chunk = chunk
         if checkpoint not in ("auto", *CHECKPOINTS):
             raise ValueError(f"checkpoint must be {choices(('auto', *CHECKPOINTS))}, got {checkpoint!r}")
@@ -162,17 +196,40 @@ class Problem(_Objective):
             if r.name not in names:
                 raise ValueError(f"regulariser for {r.name!r}: not a free parameter ({', '.join(names)})")
         self.regularisers = tuple(regularisers)
-        dtype = scene.state.pressure.dtype
         # per slot: the smallest cell (local length) and the frame's scale (world per local)
         self._h = np.min(np.asarray(scene.state.bodies.spacing), axis=1)
         self._scale = np.asarray(scene.state.bodies.frame.scale, float).reshape(-1)
-        self._state0 = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(self.dt, dtype))
         self._surface_points = {}
         for i, t in enumerate(targets):
             if residual == "surface" and t.kind == "sdf":
                 self._surface_points[i] = losses.target_surface_points(
                     t.data, scene.state.bodies, t.slot, with_areas=True
                 )
+
+    def retarget(self, targets) -> "Problem":
+        """This problem with other ``targets`` at the same times, slots and kinds (another noise
+        seed, another scan of the same experiment): a copy that shares the compiled rollout and,
+        where the targets' arrays have the same shapes, the solver's compiled steps, since the
+        targets' data are an argument of the residuals, not constants in them."""
+        targets = tuple(sorted(targets, key=lambda t: t.time))
+        same = lambda a, b: (
+            (a.time, a.slot, a.kind, a.weight, a.camera) == (b.time, b.slot, b.kind, b.weight, b.camera)
+        )
+        if len(targets) != len(self.targets) or not all(same(a, b) for a, b in zip(targets, self.targets)):
+            raise ValueError(
+                "Problem.retarget: the targets must have the same times, slots, kinds and weights"
+            )
+        new = copy.copy(self)
+        new.targets = targets
+        new._surface_points = {
+            i: losses.target_surface_points(t.data, self._state0.bodies, t.slot, with_areas=True)
+            for i, t in enumerate(targets)
+            if i in self._surface_points
+        }
+        shapes = lambda p: [tuple(np.shape(x)) for x in jax.tree.leaves(p.data)]
+        if shapes(new) != shapes(self):
+            new._compiled_solver_steps = {}
+        return new
 
     # -----------------------------------------------------------------------------------------
 
@@ -189,28 +246,68 @@ class Problem(_Objective):
         """The scene's Params with the free parameters set from ``theta``."""
         return self.parameters.apply(self.scene.params, theta)
 
-    def simulate(self, theta):
-        """The bodies at every target time (a tuple, in the targets' order). The rollout is a jit
-        at module level with the free parameters applied outside it, so that every problem with
-        the same Config, target steps and checkpoints, and State and Params of the same shapes and
-        dtypes shares one compilation: a fit and the synthetic target made at its truth, or one
-        experiment at two temperatures."""
-        return self._simulate_from(self._state0, self.params(theta))
+    @property
+    def dt(self) -> float:
+        """The first step of the current plan (s)."""
+        return self.plan.frame_dt / self.plan.substeps[0]
 
-    def _simulate_from(self, state, params):
-        return _jit_segments(state, params, self.scene.config, self._plan)
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """Steps from the start to each target (the current plan's)."""
+        return tuple(self.plan.steps(k) for k in self.frames)
+
+    def _set_plan(self, plan: timestep.Plan) -> None:
+        bounds = (0,) + self.frames
+        need = tuple(plan.steps(b) - plan.steps(a) for a, b in zip(bounds, bounds[1:]))
+        room = self._capacity
+        if room is None:
+            room = need
+        elif any(n > c for n, c in zip(need, room)):
+            room = tuple(max(c, math.ceil(_ROOM * n)) for n, c in zip(need, room))
+        self.plan = plan
+        self._reserve(room)
+
+    def _reserve(self, capacity) -> None:
+        """Lay the plan out in ``capacity`` steps per segment (a Joint makes its problems' equal,
+        so that one batched rollout runs them)."""
+        self._capacity = tuple(int(c) for c in capacity)
+        bounds = (0,) + self.frames
+        dtype = self.scene.state.pressure.dtype
+        self.schedules = tuple(
+            self.plan.schedule(a, b, c, dtype) for a, b, c in zip(bounds, bounds[1:], self._capacity)
+        )
+
+    def replan(self, theta) -> bool:
+        """Find the plan again at ``theta`` (one forward run, not differentiated): the substeps
+        ``jaxerode run`` would take at these constants. Returns whether it changed."""
+        plan = timestep.plan(self._unit, self.params(np.asarray(theta)), max(self.frames))
+        if plan == self.plan:
+            return False
+        self._set_plan(plan)
+        return True
+
+    def simulate(self, theta, schedules=None):
+        """The bodies at every target time (a tuple, in the targets' order), taking the steps of
+        ``schedules`` (default the current plan's). The rollout is a jit at module level with the
+        free parameters applied outside it and the schedule an argument, so that every problem
+        with the same Config, segment lengths and checkpoints, and State and Params of the same
+        shapes and dtypes shares one compilation: a fit and the synthetic target made at its
+        truth, one experiment at two temperatures, or one plan and the next."""
+        schedules = self.schedules if schedules is None else schedules
+        return self._simulate_from(self._state0, self.params(theta), schedules)
+
+    def _simulate_from(self, state, params, schedules):
+        return _jit_segments(state, params, self.scene.config, self._plan, schedules)
 
     @property
     def _plan(self):
         """Per target time: (steps since the last target, checkpoint chunk, checkpoint mode)."""
-        plan, done = [], 0
-        for n in self.steps:
-            seg = n - done
+        plan = []
+        for seg in self._capacity:
             chunk = min(self.chunk or _chunk(seg), seg) if seg else 0
             mode = self._mode(chunk) if seg else "chunk"
             # The chunk means nothing without checkpoints; 0 lets such problems share a rollout.
             plan.append((seg, 0 if mode == "none" else chunk, mode))
-            done = n
         return tuple(plan)
 
     def _mode(self, chunk: int) -> str:
@@ -218,28 +315,50 @@ class Problem(_Objective):
             return self.checkpoint
         # All segments go into one gradient: "none" only where every step's intermediates fit.
         per_step = world.step_bytes(self.scene.config, self._state0)
-        return world.auto_checkpoint(per_step, max(self.steps), chunk)
+        return world.auto_checkpoint(per_step, sum(self._capacity), chunk)
 
-    def _target_residual(self, i, bodies: solid.Bodies):
+    @property
+    def data(self):
+        """Per target, its data as arrays (the shape, and a surface residual's points and areas):
+        an argument of the residuals, not constants in them, so that fits of other targets with
+        the same shapes share the compiled rollout and its derivative."""
+        out = []
+        for i, t in enumerate(self.targets):
+            entry = (jnp.asarray(t.data),)
+            if t.kind == "points":
+                entry += (jnp.asarray(t.areas),)
+            if i in self._surface_points:
+                points, areas = self._surface_points[i]
+                entry += (jnp.asarray(points), jnp.asarray(areas))
+            out.append(entry)
+        return tuple(out)
+
+    @property
+    def args(self):
+        """What the solver passes its residuals besides ``theta``: ``(schedules, data)``."""
+        return (self.schedules, self.data)
+
+    def _target_residual(self, i, bodies: solid.Bodies, data):
         t = self.targets[i]
         h = float(self._h[t.slot])
         phi = bodies.phi[t.slot]
-        target = jnp.asarray(t.data, phi.dtype)
+        target = data[0].astype(phi.dtype)
         scale = math.sqrt(t.weight)
         width = self.width * h * float(self._scale[t.slot])  # the smoothing width in world units
         if t.kind == "silhouette":
             mask = losses.silhouette(bodies, t.slot, t.camera, width, self.samples)
             return scale * losses.silhouette_residual(mask, target)
+        if t.kind == "points":  # in body cells, root-mean-square over the target's surface
+            r = losses.points_residual(phi, bodies, t.slot, target, data[1].astype(phi.dtype))
+            return scale * r / (h * float(self._scale[t.slot]))
         if self.residual == "sdf":
             return scale * losses.sdf_residual(phi, target, self.band * h) / h
         if self.residual == "occupancy":
             return scale * losses.occupancy_residual(phi, target, self.width * h)
-        points, areas = self._surface_points[i]
-        r = losses.surface_residual(
-            phi, bodies, t.slot, jnp.asarray(points, phi.dtype), target, width, jnp.asarray(areas, phi.dtype)
-        )
+        points, areas = data[1].astype(phi.dtype), data[2].astype(phi.dtype)
+        r = losses.surface_residual(phi, bodies, t.slot, points, target, width, areas)
         # in body cells, root-mean-square over the target's surface
-        return scale * r / (h * float(self._scale[t.slot]) * math.sqrt(float(np.sum(areas))))
+        return scale * r / (h * float(self._scale[t.slot]) * jnp.sqrt(jnp.sum(areas)))
 
     def _regularisation(self, theta):
         out = []
@@ -258,15 +377,20 @@ class Problem(_Objective):
                 out.append(math.sqrt(r.range_weight) * losses.range_residual(v, lo, hi).reshape(-1) / typical)
         return out
 
-    def residuals(self, theta):
+    def residuals(self, theta, args=None):
         """One flat residual vector over all targets (dimensionless: body cells for distances) and
-        the regularisers; the least-squares objective is ``0.5 |r|^2``."""
-        return self.residuals_of(self.simulate(theta), theta)
+        the regularisers, with ``args = (schedules, data)`` (default ``self.args``: the current
+        plan's steps and the targets); the least-squares objective is ``0.5 |r|^2``."""
+        schedules, data = self.args if args is None else args
+        return self.residuals_of(self.simulate(theta, schedules), theta, data)
 
-    def residuals_of(self, bodies, theta):
+    def residuals_of(self, bodies, theta, data=None):
         """``residuals`` for bodies already simulated (``simulate(theta)``): several problems with
         the same scene and target times can share one rollout."""
-        parts = [self._target_residual(i, b).reshape(-1) for i, b in enumerate(bodies)]
+        data = self.data if data is None else data
+        parts = [self._target_residual(i, b, d).reshape(-1) for i, (b, d) in enumerate(zip(bodies, data))]
+        if self.robust:
+            parts = [losses.pseudo_huber(r, self.robust) for r in parts]
         parts += [p.reshape(-1) for p in self._regularisation(theta)]
         return jnp.concatenate(parts)
 
@@ -284,6 +408,9 @@ class Problem(_Objective):
         out = []
         for t, b in zip(self.targets, bodies):
             h = float(self._h[t.slot])
+            if t.kind == "points":  # a surface without an inside to compare
+                out.append(float("nan"))
+                continue
             if t.kind == "silhouette":
                 world = self.width * h * float(self._scale[t.slot])
                 a = np.asarray(losses.silhouette(b, t.slot, t.camera, world, self.samples))
@@ -337,6 +464,7 @@ class Joint(_Objective):
         self.scene = problems[0].scene
         self.targets = tuple(t for p in problems for t in p.targets)
         self.batched = len(problems) > 1 and all(_same_rollout(problems[0], p) for p in problems[1:])
+        self._align()
         if self.batched:
             self._states0 = _stack([p._state0 for p in problems])
 
@@ -356,17 +484,47 @@ class Joint(_Objective):
             out.append(jnp.reshape(_retheta(b, a.to_physical(t)), (-1,)))
         return jnp.concatenate(out)
 
-    def residuals(self, theta):
+    @property
+    def schedules(self):
+        """Each problem's schedules."""
+        return tuple(p.schedules for p in self.problems)
+
+    @property
+    def data(self):
+        """Each problem's target data."""
+        return tuple(p.data for p in self.problems)
+
+    @property
+    def args(self):
+        """What the solver passes the residuals besides ``theta``: ``(schedules, data)``."""
+        return (self.schedules, self.data)
+
+    def replan(self, theta) -> bool:
+        """Each problem's ``replan``; a batched Joint keeps their capacities equal."""
+        changed = [p.replan(self._local(p, np.asarray(theta))) for p in self.problems]
+        self._align()
+        return any(changed)
+
+    def _align(self):
+        if self.batched:
+            room = tuple(max(c) for c in zip(*(p._capacity for p in self.problems)))
+            for p in self.problems:
+                if p._capacity != room:
+                    p._reserve(room)
+
+    def residuals(self, theta, args=None):
         """The problems' residuals, stacked in their order. Where the problems differ only in
         their Params and initial State (the same Config, steps, targets' times and checkpoints),
         one ``vmap``-ed rollout runs them all: one compilation instead of one per problem."""
-        return self.residuals_of(self._bodies(theta), theta)
+        schedules, data = self.args if args is None else args
+        return self.residuals_of(self._bodies(theta, schedules), theta, data)
 
-    def _bodies(self, theta):
+    def _bodies(self, theta, schedules=None):
+        schedules = self.schedules if schedules is None else schedules
         if not self.batched:
-            return tuple(p.simulate(self._local(p, theta)) for p in self.problems)
+            return tuple(p.simulate(self._local(p, theta), s) for p, s in zip(self.problems, schedules))
         params = _stack([p.params(self._local(p, theta)) for p in self.problems])
-        stacked = jax.vmap(self.problems[0]._simulate_from)(self._states0, params)
+        stacked = jax.vmap(self.problems[0]._simulate_from)(self._states0, params, _stack(schedules))
         return tuple(jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(self.problems)))
 
     def jitted_simulate(self, theta):
@@ -378,11 +536,12 @@ class Joint(_Objective):
             return tuple(p.jitted_simulate(self._local(p, theta)) for p in self.problems)
         if not hasattr(self, "_jbodies"):
             self._jbodies = jax.jit(self._bodies)
-        return self._jbodies(theta)
+        return self._jbodies(theta, self.schedules)
 
-    def residuals_of(self, bodies, theta):
+    def residuals_of(self, bodies, theta, data=None):
         """``residuals`` for each problem's bodies already simulated (``jitted_simulate(theta)``)."""
-        parts = [p.residuals_of(b, self._local(p, theta)) for p, b in zip(self.problems, bodies)]
+        data = self.data if data is None else data
+        parts = [p.residuals_of(b, self._local(p, theta), d) for p, b, d in zip(self.problems, bodies, data)]
         return jnp.concatenate(parts)
 
     def iou(self, theta, soft: bool = False) -> list[float]:
@@ -401,18 +560,25 @@ def simulate_at(scene: sc.Scene, values: dict, time_s: float, **problem_options)
     ``problem_options`` go to ``Problem`` (``dt``, ``chunk``, ``checkpoint``)."""
     start = Target(time_s, 0, "sdf", np.asarray(scene.state.bodies.phi[0]))  # needs a target; unused
     p = Problem(scene, list(values), [start], **problem_options)
-    return p.simulate(jnp.asarray(p.parameters.theta(values)))[-1]
+    theta = p.parameters.theta(values)
+    p.replan(theta)  # the steps a run at these values takes
+    return p.simulate(jnp.asarray(theta))[-1]
 
 
-def _segments(state, params, config, plan):
+def _segments(state, params, config, plan, schedules):
     """The bodies after each of ``plan``'s segments ``(steps, chunk, checkpoint)`` rolled out in
-    turn from ``state`` (a tuple)."""
+    turn from ``state`` (a tuple), each taking the steps of its ``schedules`` entry."""
     out = []
-    for seg, chunk, mode in plan:
+    for (seg, chunk, mode), schedule in zip(plan, schedules):
         if seg:
-            state = je.rollout(state, params, config, seg, chunk=chunk, checkpoint=mode)
+            state = je.rollout(state, params, config, seg, chunk=chunk, checkpoint=mode, schedule=schedule)
         out.append(state.bodies)
     return tuple(out)
+
+
+def _multiple(time_s: float, unit: float) -> bool:
+    n = time_s / unit
+    return abs(n - round(n)) <= 1e-6 * max(1.0, n)
 
 
 # Module level, with the Config and plan static, so that problems of one rollout share its
@@ -428,9 +594,15 @@ def _stack(trees):
 
 
 def _same_rollout(a: Problem, b: Problem) -> bool:
-    """Whether ``a._simulate_from`` also rolls out ``b``: the same Config and plan (steps and
-    checkpoints), and State and Params of the same structure, shapes and dtypes."""
-    if (a.scene.config, a._plan) != (b.scene.config, b._plan):
+    """Whether ``a._simulate_from`` also rolls out ``b`` once their capacities are made equal: the
+    same Config, number of segments and checkpoint choices, and State and Params of the same
+    structure, shapes and dtypes."""
+    if (a.scene.config, len(a.frames), a.checkpoint, a.chunk) != (
+        b.scene.config,
+        len(b.frames),
+        b.checkpoint,
+        b.chunk,
+    ):
         return False
     for x, y in ((a._state0, b._state0), (a.scene.params, b.scene.params)):
         if jax.tree.structure(x) != jax.tree.structure(y):
@@ -443,12 +615,4 @@ def _same_rollout(a: Problem, b: Problem) -> bool:
 
 def _retheta(f, x):
     """``f``'s theta for the physical value ``x`` (traceable inverse of ``to_physical``)."""
-    x0 = jnp.asarray(f.start, x.dtype)
-    if f.transform == "log":
-        return jnp.log(x / x0)
-    if f.transform == "bounded":
-        lo, hi = f.bounds
-        q = (x - lo) / (hi - lo)
-        return jnp.log(q / (1 - q)) - jnp.asarray(f._logit0(), x.dtype)
-    scale = jnp.where(jnp.abs(x0) > 0, jnp.abs(x0), 1.0)
-    return (x - x0) / scale
+    return f.to_theta_traced(x)

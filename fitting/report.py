@@ -199,31 +199,101 @@ def loss_curve(history, size=(240, 400)) -> np.ndarray:
     return img
 
 
-def overlay(
-    target: np.ndarray, fit: np.ndarray, start: np.ndarray | None = None, scale: int = 4
+def _edges(inside: np.ndarray) -> np.ndarray:
+    """The cells of a mask on its boundary (inside, with a neighbour outside)."""
+    pad = np.pad(inside, 1, mode="edge")
+    out = np.zeros_like(inside)
+    for axis in (0, 1):
+        for shift in (1, -1):
+            out |= inside & ~np.roll(pad, shift, axis)[1:-1, 1:-1]
+    return out
+
+
+def points_field(points, bodies, slot: int) -> np.ndarray:
+    """A field on body ``slot``'s grid, 1 at the cells holding one of the world ``points`` and -1
+    elsewhere (3D: the middle slice across the last axis only, as :func:`outlines` shows it), for
+    drawing a ``"points"`` target."""
+    from .targets import body_frame
+
+    frame = body_frame(bodies, slot)
+    local = (
+        (np.asarray(points, float) - np.asarray(frame.translation))
+        @ np.asarray(frame.rotation)
+        / float(frame.scale)
+    )
+    idx = np.floor((local - np.asarray(bodies.origin[slot])) / np.asarray(bodies.spacing[slot])).astype(int)
+    shape = np.asarray(bodies.shape)
+    ok = np.all((idx >= 0) & (idx < shape), axis=1)
+    if len(shape) == 3:
+        ok &= idx[:, 2] == shape[2] // 2
+    out = -np.ones(tuple(shape))
+    out[tuple(idx[ok].T)] = 1.0
+    return out
+
+
+def outlines(
+    target, fit, start=None, crop: bool = True, scale: int | None = None, target_is_edge: bool = False
 ) -> np.ndarray:
-    """Masks (1 = solid, image orientation) as one RGB picture: target red, fit green (overlap
-    yellow), the start's outline grey."""
-    t = np.asarray(target, float) > 0.5
-    f = np.asarray(fit, float) > 0.5
+    """Target, fit and start as one RGB picture. Each is a field positive inside (``-phi`` of a
+    level set on a body grid: 2D as x right and y up, 3D by its middle slice across the last axis;
+    or a silhouette mask minus 1/2, already in image orientation). The target's inside is filled
+    light red, its outline red, the fit's outline green, the start's grey; with ``crop`` the
+    picture is cropped to the shapes (a margin of 3 cells) and enlarged to about 400 pixels. With
+    ``target_is_edge`` the target is drawn as the cells where it is positive (points on a surface,
+    :func:`points_field`), not filled."""
+
+    def image(field):
+        f = np.asarray(field, float)
+        if f.ndim == 3:
+            f = f[:, :, f.shape[2] // 2]
+        return (f.T[::-1] if crop else f) > 0
+
+    t, f = image(target), image(fit)
+    s = image(start) if start is not None else np.zeros_like(t)
+    if crop:
+        rows, cols = np.nonzero(t | f | s)
+        if rows.size:
+            r0, r1 = max(rows.min() - 3, 0), min(rows.max() + 4, t.shape[0])
+            c0, c1 = max(cols.min() - 3, 0), min(cols.max() + 4, t.shape[1])
+            t, f, s = t[r0:r1, c0:c1], f[r0:r1, c0:c1], s[r0:r1, c0:c1]
+    scale = scale or max(1, 400 // max(t.shape))
+    up = lambda m: np.kron(m, np.ones((scale, scale), bool))  # noqa: E731
+    t, f, s = up(t), up(f), up(s)
     img = np.full(t.shape + (3,), 255, np.uint8)
-    img[t & ~f] = (220, 60, 60)
-    img[f & ~t] = (60, 170, 60)
-    img[t & f] = (230, 200, 40)
-    if start is not None:
-        s = np.asarray(start, float) > 0.5
-        edge = s ^ np.roll(s, 1, 0) | s ^ np.roll(s, 1, 1)
-        img[edge] = (90, 90, 90)
-    return np.kron(img, np.ones((scale, scale, 1), np.uint8))
+    if not target_is_edge:
+        img[t] = (250, 215, 215)
+    img[_edges(s)] = (140, 140, 140)
+    img[t if target_is_edge else _edges(t)] = (210, 40, 40)
+    img[_edges(f)] = (30, 150, 50)
+    return img
 
 
-def body_mask_image(phi: np.ndarray) -> np.ndarray:
-    """A body's inside (``phi < 0``) as an image: 2D grids with x to the right and y up, 3D grids
-    by their middle slice across the last axis."""
-    phi = np.asarray(phi, float)
-    if phi.ndim == 3:
-        phi = phi[:, :, phi.shape[2] // 2]
-    return (phi < 0).T[::-1].astype(float)
+def write_loss_plot(path: str, history) -> str:
+    """The loss against iteration (log scale, labelled axes) as a PNG: with matplotlib where it
+    is installed (the ``plot`` extra), else a plain picture of the curve (no labels). Returns what
+    was drawn: ``"matplotlib"`` or ``"plain"``."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        write_png(path, loss_curve(history))
+        return "plain"
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.semilogy(range(len(history)), np.maximum(np.asarray(history, float), 1e-300), "o-", ms=3)
+    ax.set_xlabel("solver iteration")
+    ax.set_ylabel("loss 0.5 |r|^2 (body cells^2)")
+    ax.set_title("jaxerode fit")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+
+    def w(tmp):
+        fig.savefig(tmp, format="png")
+
+    atomic_write(path, w)
+    plt.close(fig)
+    return "matplotlib"
 
 
 def write_shape(bodies, slot: int, path_stem: str) -> str:

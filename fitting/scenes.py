@@ -84,6 +84,22 @@ def bath(temperature: float = 330.0, steps: int = 20, A: float = 60.0, B: float 
     }
 
 
+def bath3d(
+    temperature: float = 330.0, steps: int = 10, A: float = 60.0, B: float = 2000.0, n: int = 8
+) -> dict:
+    """3D: a round tablet (a cylinder, radius 0.06 m, half height 0.03 m) corroding in a still
+    acid bath at a fixed temperature (paper 5.3, Figure 1), in a 0.25 m cube of ``n^3`` fluid
+    cells, its level set on 24^3 cells of 1/128 m."""
+    raw = bath(temperature, steps, A, B)
+    raw["scene"] = {"name": "fit_bath3d", "description": "a tablet corroding in a 3D acid bath"}
+    raw["grid"] = {"shape": [n, n, n], "size": [0.25, 0.25, 0.25]}
+    raw["fluid"] = {"gravity": [0.0, 0.0, 0.0]}
+    body = raw["bodies"][0]
+    body.update(cells=[24, 24, 24], spacing=1 / 128, position=[0.125, 0.125, 0.125], origin=[-0.09375] * 3)
+    body["shape"] = {"type": "cylinder", "radius": 0.06, "half_height": 0.03}
+    return raw
+
+
 def tank(steps: int = 30, radius: float = 1.0e-4, hindered: str = "paper") -> dict:
     """2D: suspended sand in still water settles onto a ground bed that grows (paper 5.2)."""
     return {

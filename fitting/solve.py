@@ -56,14 +56,16 @@ class FitResult:
         start: name -> start value.
         units: name -> unit text.
         standard_errors: name -> one standard error (physical units) from the Jacobian at the
-            fit, ``s^2 (J^T J)^-1`` with ``s^2 = |r|^2 / (m - n)``, for fits of few constants; None
-            for maps or when not computed.
+            fit (see ``standard_errors``), for fits of few constants; None for maps, when not
+            computed, or when unavailable (``errors_note`` says why).
         loss: the final ``0.5 |r|^2``. history: the loss at the start and after every iteration.
         iterations: solver steps taken (rejected trial steps count). accepted: steps accepted.
         converged: whether the solver's tolerance test ended it. reason: why it stopped, in words.
         solver, mode: as asked. wall_s: wall time of the solve (s). theta: the unconstrained
             solution. iou: IoU of each target with the fit (binary silhouettes or insides);
             soft_iou: the same of the soft masks the losses use.
+        errors_note: how the standard errors were found, or why there are none.
+        starts: (loss, values) of every screened start, best first.
     """
 
     values: dict
@@ -82,6 +84,8 @@ class FitResult:
     theta: np.ndarray
     iou: list = dataclasses.field(default_factory=list)
     soft_iou: list = dataclasses.field(default_factory=list)
+    errors_note: str = ""
+    starts: list = dataclasses.field(default_factory=list)
 
     def report(self) -> dict:
         """A JSON-ready dict (maps by their range)."""
@@ -107,6 +111,10 @@ class FitResult:
             "wall_s": self.wall_s,
             "iou": [float(x) for x in self.iou],
             "soft_iou": [float(x) for x in self.soft_iou],
+            "errors_note": self.errors_note,
+            "starts": [
+                {"loss": loss, "values": {k: plain(v) for k, v in v.items()}} for loss, v in self.starts
+            ],
         }
 
 
@@ -132,24 +140,6 @@ def _nan_message(problem: Problem, theta, what: str) -> str:
     return f"the {what} is NaN or infinite at {text}; the fit stopped there (try a start closer to the target or smaller steps: a larger dt substep count, or a lower rate constant)"
 
 
-def standard_errors(problem, theta, residual, jac) -> dict:
-    """One standard error per free constant (physical units) from the residual ``r`` and its
-    Jacobian ``J`` with respect to ``theta`` at the fit: ``s^2 (J^T J)^-1`` with
-    ``s^2 = |r|^2 / (m - n)``, carried to physical units through the transforms (delta method)."""
-    r = np.asarray(residual, float)
-    jac = np.asarray(jac, float)
-    m, n = jac.shape
-    s2 = float(r @ r) / max(m - n, 1)
-    cov = np.linalg.pinv(jac.T @ jac) * s2
-    dx = np.asarray(
-        jax.jacfwd(lambda t: jnp.concatenate([jnp.ravel(v) for v in _physical(problem, t)]))(
-            jnp.asarray(theta)
-        )
-    )
-    cov_x = dx @ cov @ dx.T
-    return {k: float(math.sqrt(max(cov_x[i, i], 0.0))) for i, k in enumerate(problem.parameters.names)}
-
-
 def _materialised(residuals):
     """``residuals`` (a flat vector of a flat ``theta``) whose JVP builds the whole Jacobian
     (``jax.jacfwd``: one rollout carrying all n tangents) and applies it as a matrix.
@@ -164,16 +154,18 @@ def _materialised(residuals):
     """
 
     @jax.custom_jvp
-    def fn(theta):
-        return residuals(theta)
-
-    def with_aux(theta):
-        r = residuals(theta)
-        return r, r
+    def fn(theta, args):
+        return residuals(theta, args)
 
     @fn.defjvp
     def fn_jvp(primals, tangents):
-        (theta,), (dtheta,) = primals, tangents
+        # ``args`` (the steps' schedule, the targets) is data: its tangent is never used
+        (theta, args), (dtheta, _) = primals, tangents
+
+        def with_aux(t):
+            r = residuals(t, args)
+            return r, r
+
         jac, r = jax.jacfwd(with_aux, has_aux=True)(theta)
         # full precision where the backend's default would round float32 products (TF32)
         return r, jnp.matmul(jac, dtheta, precision=jax.lax.Precision.HIGHEST)
@@ -185,6 +177,328 @@ def _physical(problem: Problem, theta):
     return [f.to_physical(t) for f, t in zip(problem.parameters.items, problem.parameters._split(theta))]
 
 
+@dataclasses.dataclass
+class Progress:
+    """What a fit reports after each solver step (``fit``'s ``callback``).
+
+    Attributes:
+        iteration: solver steps so far in this run (from 1). max_steps: the most it takes.
+        loss: the loss at the current point (the last accepted one).
+        accepted: whether this step was accepted (the loss went down) or rejected (the trust
+            region shrinks and the solver tries again from the same point).
+        values: name -> physical value at the current point.
+        elapsed_s: wall time since the fit began (s); eta_s: at most this much more (s), at the
+            mean time per step so far (NaN after the first step, which includes compiling).
+        run: which start is being fitted (from 1), of ``runs``.
+        replanned: the substep plan changed at this point (see ``Problem.replan``).
+    """
+
+    iteration: int
+    max_steps: int
+    loss: float
+    accepted: bool
+    values: dict
+    elapsed_s: float
+    eta_s: float
+    run: int = 1
+    runs: int = 1
+    replanned: bool = False
+
+
+def _diagnose(problem, theta, residual, jac, start_loss, loss, atol):
+    """Why a fit that stopped at ``theta`` may not be a success, from its residual and Jacobian
+    (``jac``, m x n, in theta units): a flat region (the targets do not move with the constants),
+    a rank-deficient Jacobian, or a constant at the edge of its range. Returns ``(kind, text)``,
+    kind one of ``None``, ``"flat"``, ``"degenerate"``, ``"range"``."""
+    r = np.asarray(residual, float)
+    jac = np.asarray(jac, float)
+    names = problem.parameters.names
+    values = problem.values(np.asarray(theta))
+    big = loss > max(atol, 1e-10 * max(start_loss, 1e-300))
+    rnorm = float(np.linalg.norm(r))
+    cols = np.linalg.norm(jac, axis=0)
+    flat_cols = [n for n, c in zip(names, cols) if not c > 1e-9 * max(rnorm, 1e-12)]
+    if big and len(flat_cols) == len(names):
+        return "flat", (
+            "flat region: the targets do not change with "
+            + ", ".join(names)
+            + f" at {_values_text(values)} ({_flat_hint(names)}); start elsewhere, let the fit try "
+            "more starts (starts=...), or narrow the range"
+        )
+    outside = _outside_range(problem, theta, r, jac)
+    for f in problem.parameters.items:
+        side = outside.get(f.name) or f.at_bound(values[f.name])
+        if side is not None:
+            return "range", (
+                f"at the range's {side} bound: {f.name} = {describe(values[f.name])} in the range "
+                f"[{f.bounds[0]:g}, {f.bounds[1]:g}]; the best fit may lie outside it: widen the range "
+                "if the truth may be there"
+            )
+    if flat_cols and big:
+        return "flat", (
+            f"flat region in {', '.join(flat_cols)}: the targets do not change with it at "
+            f"{_values_text(values)} ({_flat_hint(flat_cols)}); fix it or start elsewhere"
+        )
+    sv = np.linalg.svd(jac, compute_uv=False) if jac.size else np.zeros(0)
+    if sv.size > 1 and not sv[-1] > 1e-8 * sv[0]:
+        return "degenerate", (
+            "degenerate: the Jacobian is rank-deficient (singular values "
+            + ", ".join(f"{x:.3g}" for x in sv)
+            + f"): the targets cannot tell {', '.join(names)} apart at these values"
+        )
+    return None, ""
+
+
+def _outside_range(problem, theta, residual, jac, near: float = 0.1) -> dict:
+    """The scalar constants whose Gauss-Newton optimum lies beyond an end of their range while
+    they sit within ``near`` of that end (in the range's unit interval ``p = sigmoid(theta)``):
+    ``{name: "lower" | "upper"}``. A bounded transform approaches its end only as theta grows
+    without bound, so the end itself is never reached; the linear model in ``p`` says whether
+    the fit is pressing against it."""
+    items = problem.parameters.items
+    jac = np.asarray(jac, float)
+    theta = np.asarray(theta, float).reshape(-1)
+    if jac.ndim != 2 or jac.shape[1] != theta.size or not all(f.shape == () for f in items):
+        return {}
+    p = 1.0 / (1.0 + np.exp(-theta))
+    bounded = np.array([f.bounds is not None and f.transform != "linear" for f in items])
+    if not bounded.any():
+        return {}
+    scale = np.where(bounded, np.maximum(p * (1 - p), 1e-300), 1.0)
+    step, *_ = np.linalg.lstsq(jac / scale, -np.asarray(residual, float), rcond=None)
+    out = {}
+    for i, f in enumerate(items):
+        if not bounded[i]:
+            continue
+        if p[i] > 1 - near and p[i] + step[i] > 1:
+            out[f.name] = "upper"
+        elif p[i] < near and p[i] + step[i] < 0:
+            out[f.name] = "lower"
+    return out
+
+
+def _predicted_gain(residual, jac) -> float:
+    """The most a Gauss-Newton step can lower ``0.5 |r|^2`` by the linear model:
+    ``0.5 |P r|^2`` with ``P`` the projection onto the columns of ``J``."""
+    r = np.asarray(residual, float)
+    jac = np.asarray(jac, float)
+    if not jac.size:
+        return 0.0
+    step, *_ = np.linalg.lstsq(jac, r, rcond=None)
+    fitted = jac @ step
+    return 0.5 * float(fitted @ fitted)
+
+
+def _values_text(values) -> str:
+    return ", ".join(f"{k} = {describe(v)}" for k, v in values.items())
+
+
+def _flat_hint(names) -> str:
+    laws = {n.split(".")[-2] if n.startswith("bodies.") else n.split(".")[0] for n in names}
+    if "erosion" in laws:
+        return "nothing erodes at these constants: the shear stress stays below tau_c"
+    if "acid" in laws:
+        return "nothing corrodes at these constants: the rate A exp(-B/T) is negligible"
+    if laws & {"sediment", "settling"}:
+        return "the deposit does not change with these constants"
+    return "the shape does not depend on them here"
+
+
+def standard_errors(problem, theta, residual, jac):
+    """One standard error per free constant (physical units) from the residual ``r`` and its
+    Jacobian ``J`` with respect to ``theta`` at the fit: ``s^2 (J^T J)^-1`` with
+    ``s^2 = |r|^2 / (m - n)`` over the ``m`` residual entries that carry signal (a nonzero
+    residual or Jacobian row; cells outside every narrow band carry none), carried to physical
+    units through the transforms (delta method). Returns ``(errors, why)``: ``errors`` None, and
+    ``why`` the reason, where the Jacobian is rank-deficient or too few entries carry signal."""
+    r = np.asarray(residual, float)
+    jac = np.asarray(jac, float)
+    live = (r != 0) | np.any(jac != 0, axis=1)
+    r, jac = r[live], jac[live]
+    m, n = jac.shape
+    if m <= n:
+        return None, f"{m} residual entries carry signal for {n} constants: no error estimate"
+    sv = np.linalg.svd(jac, compute_uv=False)
+    if not sv[-1] > 1e-8 * max(sv[0], 1e-300):
+        return None, "the Jacobian is rank-deficient at the fit: the constants are not determined"
+    s2 = float(r @ r) / (m - n)
+    cov = np.linalg.inv(jac.T @ jac) * s2
+    dx = np.asarray(
+        jax.jacfwd(lambda t: jnp.concatenate([jnp.ravel(v) for v in _physical(problem, t)]))(
+            jnp.asarray(theta)
+        )
+    )
+    cov_x = dx @ cov @ dx.T
+    errors = {k: float(math.sqrt(max(cov_x[i, i], 0.0))) for i, k in enumerate(problem.parameters.names)}
+    return errors, f"from {m} residual entries that carry signal (of {len(live)})"
+
+
+def _residuals_and_jacobian(problem):
+    """``(theta, args) -> (r, J)``, jitted once per problem: one forward-mode pass gives both."""
+    cache = problem.__dict__.setdefault("_compiled_solver_steps", {})
+    if "rj" not in cache:
+
+        def rj(theta, args):
+            f = lambda t: (problem.residuals(t, args),) * 2
+            jac, r = jax.jacfwd(f, has_aux=True)(theta)
+            return r, jac
+
+        cache["rj"] = jax.jit(rj)
+    return cache["rj"]
+
+
+def profile_intervals(
+    problem, result: FitResult, level: float = 0.95, rtol: float = 0.02, max_refits: int = 8
+) -> tuple[dict | None, str]:
+    """Profile-likelihood intervals of a few-constant least-squares fit, in physical units:
+    for each constant, the values at which the loss, minimised over the other constants, has
+    risen by ``chi2(level, 1) s^2 / 2`` above the fit's (``s^2`` as in :func:`standard_errors`).
+    Unlike ``1.96`` standard errors they follow the loss where it is not quadratic (a log
+    constant near a threshold), and they end at the range's ends where the loss never rises
+    that far. Each point re-fits the other constants by damped Gauss-Newton steps on the
+    problem's compiled residuals and Jacobian, with the substep plan found again (outside
+    differentiation). ``rtol`` is the endpoints' accuracy relative to the interval's width.
+
+    Returns ``({name: (lo, hi)}, note)``, or ``(None, why)`` where the fit has no usable
+    residual (a degenerate Jacobian, too few entries carrying signal, a map)."""
+    from scipy.stats import chi2
+
+    items = problem.parameters.items
+    if not all(f.shape == () for f in items):
+        return None, "profile intervals are for scalar constants, not maps"
+    rj = _residuals_and_jacobian(problem)
+    theta_fit = np.asarray(result.theta, float)
+    dtype = problem.scene.state.pressure.dtype
+
+    def evaluate(theta):
+        problem.replan(theta)
+        r, jac = rj(jnp.asarray(theta, dtype), problem.args)
+        return np.asarray(r, float), np.asarray(jac, float)
+
+    r0, j0 = evaluate(theta_fit)
+    live = (r0 != 0) | np.any(j0 != 0, axis=1)
+    m, n = int(live.sum()), len(items)
+    if m <= n:
+        return None, f"{m} residual entries carry signal for {n} constants: no interval"
+    sv = np.linalg.svd(j0[live], compute_uv=False)
+    if not sv[-1] > 1e-8 * max(sv[0], 1e-300):
+        return None, "the Jacobian is rank-deficient at the fit: the constants are not determined"
+    s2 = float(r0[live] @ r0[live]) / (m - n)
+    best = 0.5 * float(r0 @ r0)
+    rise = 0.5 * float(chi2.ppf(level, 1)) * s2
+    sigma = np.sqrt(np.diag(np.linalg.inv(j0[live].T @ j0[live])) * s2)
+
+    def profile(i, c, warm):
+        """The least loss with theta_i = c, the others from ``warm``: (loss, theta)."""
+        theta = np.array(warm, float)
+        theta[i] = c
+        others = [k for k in range(n) if k != i]
+        r, jac = evaluate(theta)
+        loss, damping = 0.5 * float(r @ r), 1e-3
+        for _ in range(max_refits if others else 0):
+            jo = jac[:, others]
+            a = jo.T @ jo
+            g = jo.T @ r
+            step = np.linalg.solve(a + damping * np.diag(np.diag(a) + 1e-300), -g)
+            trial = theta.copy()
+            trial[others] += step
+            rt, jt = evaluate(trial)
+            lt = 0.5 * float(rt @ rt)
+            if np.isfinite(lt) and lt < loss:
+                done = loss - lt <= 1e-10 * max(loss, 1e-300) + 1e-3 * rise
+                theta, r, jac, loss, damping = trial, rt, jt, lt, damping / 10
+                if done:
+                    break
+            else:
+                damping *= 10
+        return loss, theta
+
+    out = {}
+    for i, f in enumerate(items):
+        ends = []
+        for side in (-1.0, 1.0):
+            inside, warm = theta_fit[i], theta_fit
+            step = side * max(math.sqrt(float(chi2.ppf(level, 1))) * sigma[i], 1e-6)
+            outside = None
+            for _ in range(8):  # widen until the loss has risen far enough, or the range ends
+                c = inside + step
+                if abs(c) > 40.0:  # sigmoid/exp saturate: the interval reaches the range's end
+                    break
+                loss, theta = profile(i, c, warm)
+                if np.isfinite(loss) and loss - best < rise:
+                    inside, warm, step = c, theta, 2 * step
+                else:
+                    outside = c
+                    break
+            if outside is None:
+                ends.append(40.0 * side)
+                continue
+            for _ in range(12):  # bisect in theta to rtol of the interval's half-width
+                if abs(outside - inside) <= rtol * abs(inside - theta_fit[i] + (outside - inside)):
+                    break
+                c = 0.5 * (inside + outside)
+                loss, theta = profile(i, c, warm)
+                if np.isfinite(loss) and loss - best < rise:
+                    inside, warm = c, theta
+                else:
+                    outside = c
+            ends.append(0.5 * (inside + outside))
+        lo, hi = (float(f.to_physical(jnp.asarray(e))) for e in ends)
+        out[f.name] = (lo, hi)
+    problem.replan(theta_fit)
+    return out, f"profile likelihood at {level:g}, s^2 from {m} residual entries that carry signal"
+
+
+def _latin_hypercube(problem, count: int, spread: float, seed: int) -> list[np.ndarray]:
+    """``count`` starts (thetas) by Latin hypercube sampling of each constant within a factor
+    ``spread`` of its start (log-uniform for the log transform), clipped to its range."""
+    rng = np.random.default_rng(seed)
+    items = problem.parameters.items
+    cols = []
+    for f in items:
+        u = (rng.permutation(count) + rng.uniform(size=count)) / count
+        x0 = float(f.start)
+        if f.transform == "log":
+            x = x0 * np.exp(math.log(spread) * (2 * u - 1))
+        elif f.transform == "bounded":
+            lo, hi = f.bounds
+            x = lo + (hi - lo) * u
+        else:
+            scale = abs(x0) if x0 else 1.0
+            x = x0 + scale * (2 * u - 1) * (spread - 1)
+        if f.bounds is not None and f.transform != "linear":
+            lo, hi = f.bounds
+            width = (math.log(hi / lo) if f.transform == "log" else hi - lo) * 1e-3
+            if f.transform == "log":
+                x = np.clip(x, lo * math.exp(width), hi * math.exp(-width))
+            else:
+                x = np.clip(x, lo + width, hi - width)
+        cols.append(x)
+    return [problem.parameters.theta({f.name: c[i] for f, c in zip(items, cols)}) for i in range(count)]
+
+
+def _screen(problem, thetas, log) -> list[tuple[float, bool, np.ndarray]]:
+    """(loss, flat, theta) of each start, each with its own plan: the starts on slopes first, best
+    first, then the flat ones, then NaN. Starts whose losses tie (to 1e-9) at other constants lie
+    on one plateau, a flat region (nothing erodes, corrodes or settles there)."""
+    losses = []
+    for i, theta in enumerate(thetas):
+        problem.replan(theta)
+        loss = float(problem.jitted_loss(jnp.asarray(theta)))
+        losses.append(loss if math.isfinite(loss) else math.inf)
+    out = []
+    for i, (loss, theta) in enumerate(zip(losses, thetas)):
+        ties = sum(abs(loss - other) <= 1e-9 * max(abs(loss), 1e-300) for other in losses)
+        flat = math.isfinite(loss) and ties > 1
+        if log is not None:
+            note = " (flat: tied with other starts)" if flat else ""
+            log(
+                f"start {i + 1}/{len(thetas)}: loss {loss:.6g}{note} at {_values_text(problem.values(theta))}"
+            )
+        out.append((loss, flat, np.asarray(theta)))
+    return sorted(out, key=lambda x: (not math.isfinite(x[0]), x[1], x[0]))
+
+
 def fit(
     problem: Problem,
     solver: str = "levenberg_marquardt",
@@ -194,25 +508,43 @@ def fit(
     atol: float = 1e-9,
     patience: int = 8,
     theta0=None,
-    callback: Callable[[int, float, dict], None] | None = None,
+    callback: Callable[[Progress], None] | None = None,
     errors: bool | None = None,
+    starts: int | None = None,
+    spread: float = 10.0,
+    restarts: int = 2,
+    seed: int = 0,
+    log: Callable[[str], None] | None = None,
 ) -> FitResult:
     """Fit ``problem``'s free parameters.
 
+    A fit of a few constants first screens ``starts`` starts (the given one and a Latin hypercube
+    within a factor ``spread`` of it, each constant within its range): one forward run each,
+    with its own substep plan. It fits from the best, and where that run stops without success
+    (a flat region, a bound, no progress) from the next best, up to ``restarts`` more. After
+    every accepted step the substep plan is found again (``Problem.replan``). A fit reports
+    ``converged`` only where the solver's tolerance test ended it away from a flat region and
+    the range's bounds; the reason says which otherwise.
+
     Args:
-        problem: the fit.
+        problem: the fit (a ``Problem`` or ``Joint``).
         solver: one of ``SOLVERS``.
         mode: ``"fwd"`` or ``"bwd"`` derivatives (default: forward for least squares, reverse for
             minimisers).
-        max_steps: most solver steps.
+        max_steps: most solver steps per start.
         rtol, atol: optimistix's relative and absolute tolerances on the parameters and loss.
         patience: stop as unable to improve after this many rejected steps in a row.
         theta0: the unconstrained start (default: the free parameters' start values).
-        callback: ``callback(iteration, loss, values)`` after every step (progress).
+        callback: ``callback(Progress)`` after every step.
         errors: compute standard errors (default: for least squares with at most 20 entries).
+        starts: starts to screen (default: 8 for at most 4 scalar constants, else 1: the start).
+        spread: the screened starts lie within this factor of the start (log constants).
+        restarts: further runs from the next best starts after a run that did not succeed.
+        seed: the Latin hypercube's random seed.
+        log: ``log(text)`` for what the fit is doing between steps (compiling, screening).
 
     Raises:
-        FitError: the loss became NaN; the message names the parameter values that caused it.
+        FitError: the loss at the start became NaN; the message names the parameter values.
     """
     least_squares = solver in LEAST_SQUARES
     if solver not in SOLVERS:
@@ -220,6 +552,66 @@ def fit(
     mode = mode or ("fwd" if least_squares else "bwd")
     if mode not in ("fwd", "bwd"):
         raise ValueError(f"mode must be 'fwd' or 'bwd', got {mode!r}")
+    scalars = all(f.shape == () for f in problem.parameters.items)
+    if starts is None:
+        starts = 8 if scalars and problem.size <= 4 else 1
+    if starts > 1 and not scalars:
+        raise ValueError("fit: starts > 1 screens constants, not maps")
+    wall0 = time.perf_counter()
+    theta_start = np.asarray(problem.theta0() if theta0 is None else theta0, float)
+    say = log or (lambda text: None)
+    say("compiling the rollout (the first evaluation)...")
+    candidates = [theta_start]
+    if starts > 1:
+        candidates += _latin_hypercube(problem, starts - 1, spread, seed)
+    ranked = _screen(problem, candidates, say if starts > 1 else None)
+    if not math.isfinite(ranked[0][0]):
+        raise FitError(_nan_message(problem, theta_start, "loss at every start"))
+    runs = [r for r in ranked if math.isfinite(r[0])][: 1 + max(0, int(restarts))]
+    best = result = None
+    for run_index, (_, _, y0) in enumerate(runs, 1):
+        if run_index > 1:
+            say(
+                f"run {run_index - 1} did not succeed ({result.reason}); fitting again from the next best start"
+            )
+        result = _solve_one(
+            problem,
+            solver,
+            mode,
+            least_squares,
+            y0,
+            max_steps,
+            rtol,
+            atol,
+            patience,
+            callback,
+            errors,
+            wall0,
+            run_index,
+            len(runs),
+            say,
+        )
+        if best is None or result.loss < best.loss or (result.converged and not best.converged):
+            best = result
+        if best.converged:
+            break
+    best.start = problem.values(theta_start)
+    best.wall_s = time.perf_counter() - wall0
+    best.starts = [(float(loss), problem.values(t)) for loss, _, t in ranked]
+    if not np.array_equal(best.theta, problem.theta0()):
+        problem.replan(best.theta)
+    best.iou, best.soft_iou = problem.iou(best.theta), problem.iou(best.theta, soft=True)
+    return best
+
+
+def _compiled_steps(problem, solver, mode, least_squares, rtol, atol):
+    """The solver's jitted ``init`` and ``step`` for ``problem``, made once per problem and
+    solver setting: the runs of one fit (and fits of the same problem from other starts) share
+    their compilation, the largest part of a small fit's wall time."""
+    cache = problem.__dict__.setdefault("_compiled_solver_steps", {})
+    key = (solver, mode, float(rtol), float(atol))
+    if key in cache:
+        return cache[key]
     opt = make_solver(solver, rtol, atol)
     options = {"jac": mode} if least_squares else {"autodiff_mode": mode}
     objective = problem.residuals if least_squares else problem.loss
@@ -227,38 +619,93 @@ def fit(
         objective = _materialised(objective)
 
     def fn(y, args):
-        return objective(y), None
+        return objective(y, args), None
 
-    y = jnp.asarray(problem.theta0() if theta0 is None else theta0, problem.scene.state.pressure.dtype)
-    wall0 = time.perf_counter()
-    f_struct, aux_struct = jax.eval_shape(fn, y, None)
     tags = frozenset()
-    init = eqx.filter_jit(lambda y: opt.init(fn, y, None, options, f_struct, aux_struct, tags))
 
     @eqx.filter_jit
-    def step(y, state):
-        y, state, _ = opt.step(fn, y, None, options, state, tags)
-        done, result = opt.terminate(fn, y, None, options, state, tags)
+    def init(y, args):
+        f_struct, aux_struct = jax.eval_shape(fn, y, args)
+        return opt.init(fn, y, args, options, f_struct, aux_struct, tags)
+
+    @eqx.filter_jit
+    def step(y, state, args):
+        y, state, _ = opt.step(fn, y, args, options, state, tags)
+        done, result = opt.terminate(fn, y, args, options, state, tags)
         return y, state, done, result, _loss_of(state, least_squares)
 
+    cache[key] = (init, step)
+    return init, step
+
+
+def _solve_one(
+    problem,
+    solver,
+    mode,
+    least_squares,
+    y,
+    max_steps,
+    rtol,
+    atol,
+    patience,
+    callback,
+    errors,
+    wall0,
+    run_index,
+    runs,
+    say,
+):
+    problem.replan(y)
+    args = problem.args
+    y = jnp.asarray(y, problem.scene.state.pressure.dtype)
+    init, step = _compiled_steps(problem, solver, mode, least_squares, rtol, atol)
     start_loss = float(problem.jitted_loss(y))
     if not math.isfinite(start_loss):
         raise FitError(_nan_message(problem, y, "loss at the start"))
     history = [start_loss]
-    state = init(y)
+    state = init(y, args)
     reason, converged, it = f"reached max_steps = {max_steps}", False, 0
     best_y, best_loss = y, start_loss
+    accepted_before = 0
+    say(f"compiling the solver step (the rollout's derivative){'' if run_index == 1 else ' if needed'}...")
+    t_first = None
     for it in range(1, max_steps + 1):
-        y, state, done, result, loss = step(y, state)
+        y, state, done, result, loss = step(y, state, args)
         loss = float(loss)
-        trial = getattr(state, "y_eval", y)
+        if t_first is None:
+            t_first = time.perf_counter()
+        accepted_now = int(getattr(state, "num_accepted_steps", it))
+        accepted = accepted_now > accepted_before
+        accepted_before = accepted_now
         if not math.isfinite(loss):
+            trial = getattr(state, "y_eval", y)
             raise FitError(_nan_message(problem, trial, "loss"))
         history.append(loss)
         if loss < best_loss:
             best_y, best_loss = y, loss
+        replanned = False
+        if accepted and not bool(done):
+            # the substeps a run would take at the new constants (outside differentiation)
+            replanned = problem.replan(np.asarray(y))
+            args = problem.args
         if callback is not None:
-            callback(it, loss, problem.values(np.asarray(y)))
+            elapsed = time.perf_counter() - wall0
+            # the first step includes its compilation: the time per step counts from its end
+            per = (time.perf_counter() - t_first) / (it - 1) if it > 1 else math.nan
+            callback(
+                Progress(
+                    it,
+                    max_steps,
+                    loss,
+                    accepted,
+                    problem.values(np.asarray(y)),
+                    elapsed,
+                    per * (max_steps - it),
+                    run_index,
+                    runs,
+                    replanned,
+                )
+            )
         if bool(done):
             converged = bool(result == optx.RESULTS.successful)
             reason = (
@@ -281,24 +728,36 @@ def fit(
             f"({history[0]:.6g}; the free parameters may not affect the targets, or the start is "
             "a local minimum)"
         )
-    wall = time.perf_counter() - wall0
     y = best_y if best_loss <= float(history[-1]) else y
     accepted = int(getattr(state, "num_accepted_steps", it))
+    if least_squares:
+        r, jac = eqx.filter_jit(lambda st: (st.f_info.residual, st.f_info.jac.as_matrix()))(state)
+        if not converged and reason.startswith(("cannot improve: ", "reached max_steps")):
+            gain = _predicted_gain(r, jac)
+            if gain <= max(rtol * best_loss, atol) and best_loss < history[0]:
+                converged = True
+                reason = (
+                    f"converged: a stationary point (no step can lower the loss {best_loss:.3g} by more "
+                    f"than {gain:.2g}, by the Gauss-Newton model)"
+                )
     values = problem.values(np.asarray(y))
-    start = problem.values(np.asarray(problem.theta0() if theta0 is None else theta0))
     units = {f.name: f.unit for f in problem.parameters.items}
     if errors is None:
         errors = least_squares and problem.size <= 20 and all(f.shape == () for f in problem.parameters.items)
-    se = None
-    if errors:
-        # the Jacobian the solver linearised at its last accepted point: a matrix already
-        # (``_materialised`` forward, ``jax.jacrev`` reverse), so this compiles no derivative
-        r, jac = eqx.filter_jit(lambda st: (st.f_info.residual, st.f_info.jac.as_matrix()))(state)
-        se = standard_errors(problem, np.asarray(y), r, jac)
-    iou, soft = problem.iou(y), problem.iou(y, soft=True)
+    se, se_note = None, "not computed"
+    if least_squares:
+        # the Jacobian the solver linearised at its last accepted point (above): a matrix
+        # already (``_materialised`` forward, ``jax.jacrev`` reverse), so this compiles no derivative
+        kind, why = _diagnose(problem, y, r, jac, history[0], best_loss, atol)
+        if kind is not None:
+            converged, reason = False, why
+        if errors:
+            se, se_note = standard_errors(problem, np.asarray(y), r, jac)
+            if kind in ("flat", "degenerate"):
+                se, se_note = None, f"unavailable: {why}"
     return FitResult(
         values,
-        start,
+        {},
         units,
         se,
         best_loss,
@@ -309,8 +768,7 @@ def fit(
         reason,
         solver,
         mode,
-        wall,
+        time.perf_counter() - wall0,
         np.asarray(y),
-        iou,
-        soft,
+        errors_note=se_note,
     )

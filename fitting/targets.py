@@ -30,7 +30,8 @@ from jaxerode.grid import Grid
 MESH_EXTENSIONS = (".obj", ".stl", ".ply", ".glb", ".off")
 FIELD_EXTENSIONS = (".npy", ".npz")
 IMAGE_EXTENSIONS = (".png",)
-KINDS = ("sdf", "silhouette")
+KINDS = ("sdf", "silhouette", "points")
+SVG_EXTENSIONS = (".svg",)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -259,6 +260,19 @@ def _check_slot(bodies: Bodies, slot, what: str) -> int:
     return int(slot)
 
 
+def _in_box(points, bodies: Bodies, slot: int) -> np.ndarray:
+    """Which world ``points`` lie inside body ``slot``'s grid box."""
+    frame = body_frame(bodies, slot)
+    local = (
+        (np.asarray(points, np.float64) - np.asarray(frame.translation))
+        @ np.asarray(frame.rotation)
+        / float(frame.scale)
+    )
+    lo = np.asarray(bodies.origin[slot], np.float64)
+    hi = lo + np.asarray(bodies.shape) * np.asarray(bodies.spacing[slot], np.float64)
+    return np.all((local >= lo) & (local <= hi), axis=1)
+
+
 def body_grid(bodies: Bodies, slot: int) -> Grid:
     """The body's own grid (local length units) of slot ``slot``, as a :class:`~jaxerode.grid.Grid`."""
     slot = _check_slot(bodies, slot, "body_grid")
@@ -317,6 +331,57 @@ def sdf_from_mesh(path_or_mesh, bodies: Bodies, slot: int, robust: bool = False)
     return meshes.mesh_to_sdf(moved, body_grid(bodies, slot), robust=robust)
 
 
+def mesh_surface_points(path_or_mesh) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh's vertices (``(P, 3)``, WORLD length) and each one's share of the surface area (a
+    third of its triangles' areas, length^2): the points a ``"points"`` target compares the
+    simulated level set at, exactly where the mesh is (no mesh-to-grid distance in between)."""
+    mesh = path_or_mesh if isinstance(path_or_mesh, trimesh.Trimesh) else _load_any_mesh(path_or_mesh)
+    points = np.asarray(mesh.vertices, np.float64)
+    areas = np.zeros(len(points))
+    np.add.at(areas, np.asarray(mesh.faces).ravel(), np.repeat(np.asarray(mesh.area_faces) / 3.0, 3))
+    keep = areas > 0
+    return points[keep], areas[keep]
+
+
+def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices (``(P, 2)``, WORLD length) of the outlines in an SVG that ``jaxerode run``
+    wrote (``contours/frame_NNNN.svg``: paths of ``M``/``L`` points, ``Z`` closing, in world units
+    with y down from the top of the scene's domain ``bounds = ((xmin, ymin), (xmax, ymax))``),
+    and each one's share of the outline's length (half of its two segments'). Raises
+    ``ValueError`` naming the file for one it cannot read or one with no outline."""
+    import re
+    import xml.etree.ElementTree as ET
+
+    path = os.fspath(path)
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError) as e:
+        raise ValueError(f"load_svg: cannot read {path!r}: {e}") from None
+    (x0, _), (_, y1) = bounds
+    pts, ars = [], []
+    for node in root.iter():
+        if not node.tag.endswith("path"):
+            continue
+        for sub in re.findall(r"M[^M]*", node.get("d", "")):
+            closed = sub.rstrip().endswith("Z")
+            nums = re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", sub)
+            xy = np.asarray(nums, float).reshape(-1, 2)
+            c = np.stack([xy[:, 0] + x0, y1 - xy[:, 1]], -1)
+            ring = np.concatenate([c, c[:1]]) if closed else c
+            seg = np.linalg.norm(np.diff(ring, axis=0), axis=-1)
+            share = np.zeros(len(ring))
+            share[:-1] += 0.5 * seg
+            share[1:] += 0.5 * seg
+            if closed:
+                share[0] += share[-1]
+                share = share[:-1]
+            pts.append(c)
+            ars.append(share)
+    if not pts:
+        raise ValueError(f"load_svg: {path!r} holds no outline (no <path> with points)")
+    return np.concatenate(pts), np.concatenate(ars)
+
+
 def occupancy_to_sdf(inside, spacing) -> np.ndarray:
     """Approximate signed distance (length units of ``spacing``; negative inside) of a boolean
     occupancy grid, from Euclidean distance transforms between cell centres.
@@ -337,14 +402,36 @@ def occupancy_to_sdf(inside, spacing) -> np.ndarray:
     return np.where(inside, -(d_in - half), d_out - half)
 
 
-def load_field(path, bodies: Bodies, slot: int, kind: str = "sdf") -> np.ndarray:
+def frame_bodies(path) -> list[str]:
+    """The bodies a frame file of ``jaxerode run`` holds (``bodies/NAME/phi``); empty for other
+    ``.npz`` files."""
+    with np.load(os.fspath(path), allow_pickle=False) as data:
+        return [k.split("/")[1] for k in data.files if k.startswith("bodies/") and k.endswith("/phi")]
+
+
+def frame_time(path) -> float | None:
+    """The simulated time (s) of a frame file of ``jaxerode run`` (its ``t``), or None for an
+    array file without one."""
+    path = os.fspath(path)
+    if not path.lower().endswith(".npz") or not os.path.isfile(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return float(data["t"]) if "t" in data.files and frame_bodies(path) else None
+    except Exception:
+        return None
+
+
+def load_field(path, bodies: Bodies, slot: int, kind: str = "sdf", body: str | None = None) -> np.ndarray:
     """A target field from a ``.npy``/``.npz`` array on body ``slot``'s grid, as a signed distance
     (numpy float64 ``bodies.shape``, LOCAL length units, negative inside).
 
     ``kind="sdf"``: the array is already a signed distance in local length units. ``"occupancy"``:
     1 (or True) inside, 0 outside (fractions: inside where > 1/2); converted by
-    :func:`occupancy_to_sdf`. An ``.npz`` holding one array uses it; otherwise it must hold one named
-    ``kind`` or ``"phi"``.
+    :func:`occupancy_to_sdf`. A frame file of ``jaxerode run`` (``frames/frame_NNNNN.npz``) gives
+    the level set of the body named ``body`` (``bodies/NAME/phi``; the only one if it holds one).
+    Another ``.npz`` holding one array uses it; otherwise it must hold one named ``kind`` or
+    ``"phi"``.
 
     Raises ``ValueError`` naming the file for a missing or unreadable file, a shape other than the
     body grid's (both shapes named), non-finite values, or occupancy values outside [0, 1].
@@ -363,7 +450,28 @@ def load_field(path, bodies: Bodies, slot: int, kind: str = "sdf") -> np.ndarray
         if ext == ".npz":
             with loaded:
                 names = list(loaded.files)
-                name = names[0] if len(names) == 1 else next((k for k in (kind, "phi") if k in names), None)
+                in_frame = [k.split("/")[1] for k in names if k.startswith("bodies/") and k.endswith("/phi")]
+                if in_frame:
+                    if body is None and len(in_frame) > 1:
+                        raise ValueError(
+                            f"load_field: {path!r} is a frame file of bodies {', '.join(in_frame)}; name "
+                            f"one ({path}:{in_frame[0]})"
+                        )
+                    body = in_frame[0] if body is None else body
+                    if body not in in_frame:
+                        raise ValueError(
+                            f"load_field: {path!r} has no body {body!r}; its bodies are {', '.join(in_frame)}"
+                        )
+                    name = f"bodies/{body}/phi"
+                    kind = "sdf"
+                elif body is not None:
+                    raise ValueError(
+                        f"load_field: {path!r} is not a frame file of jaxerode run; it has no bodies"
+                    )
+                else:
+                    name = (
+                        names[0] if len(names) == 1 else next((k for k in (kind, "phi") if k in names), None)
+                    )
                 if name is None:
                     raise ValueError(
                         f"load_field: {path!r} holds arrays {names}; expected one array, or one named "
@@ -414,9 +522,11 @@ class Target:
         slot: body index in the stack.
         kind: ``"sdf"`` (``data`` is a signed distance on the body grid, LOCAL length units) or
             ``"silhouette"`` (``data`` is a ``camera.pixels`` mask, 1 = solid).
-        data: numpy array as above.
+        data: numpy array as above; for ``"points"`` the ``(P, d)`` WORLD points of the wanted
+            surface (a mesh's vertices, an outline's points).
         camera: the :class:`Camera` of a silhouette; ``None`` for an SDF.
         weight: non-negative factor of this target's residual.
+        areas: for ``"points"``, each point's share of the surface (world length^(d-1)).
     """
 
     time: float
@@ -425,6 +535,7 @@ class Target:
     data: np.ndarray
     camera: Camera | None = None
     weight: float = 1.0
+    areas: np.ndarray | None = None
 
     def __post_init__(self):
         time, weight = float(self.time), float(self.weight)
@@ -446,6 +557,20 @@ class Target:
                 raise ValueError(
                     f"Target.data has shape {data.shape}, the camera's pixels are {self.camera.pixels}"
                 )
+        elif self.kind == "points":
+            if data.ndim != 2 or data.shape[1] not in (2, 3) or len(data) == 0:
+                raise ValueError(
+                    f"Target.data of a 'points' target must be (P, 2) or (P, 3), got {data.shape}"
+                )
+            areas = np.ones(len(data)) if self.areas is None else np.asarray(self.areas, np.float64)
+            if (
+                areas.shape != (len(data),)
+                or not np.all(np.isfinite(areas))
+                or np.any(areas < 0)
+                or areas.sum() <= 0
+            ):
+                raise ValueError(f"Target.areas must be {len(data)} finite shares >= 0, not all 0")
+            object.__setattr__(self, "areas", areas)
         elif data.ndim not in (2, 3):
             raise ValueError(f"Target.data of an 'sdf' target must be a 2D or 3D grid, got {data.shape}")
         object.__setattr__(self, "time", time)
@@ -456,25 +581,57 @@ class Target:
     @staticmethod
     def from_file(
         path,
-        time: float,
+        time: float | None,
         bodies: Bodies,
         slot: int,
         camera: Camera | None = None,
         weight: float = 1.0,
         field_kind: str = "sdf",
         threshold: float = 0.5,
+        body: str | None = None,
+        mesh_as: str = "points",
+        bounds=None,
     ) -> Target:
         """A target from a file, by its extension: a mesh (``.obj .stl .ply .glb .off``, world
-        coordinates) -> :func:`sdf_from_mesh`; an array (``.npy .npz``) -> :func:`load_field` with
-        ``field_kind``; a ``.png`` -> :func:`load_silhouette` (needs ``camera``).
-        ``time`` in seconds."""
+        coordinates) -> a ``"points"`` target of its vertices (:func:`mesh_surface_points`;
+        ``mesh_as="sdf"``: :func:`sdf_from_mesh` instead); an outline SVG of ``jaxerode run``
+        (2D; ``bounds`` the scene's domain) -> a ``"points"`` target of its points; an array
+        (``.npy .npz``, or a frame file of ``jaxerode run`` with its body ``body``) ->
+        :func:`load_field` with ``field_kind``; a ``.png`` -> :func:`load_silhouette` (needs
+        ``camera``). ``time`` in seconds; None takes a frame file's own time and is an error for
+        every other file."""
         path = os.fspath(path)
         slot = _check_slot(bodies, slot, f"Target.from_file({path!r})")
         ext = os.path.splitext(path)[1].lower()
+        if time is None:
+            time = frame_time(path)
+            if time is None:
+                raise ValueError(
+                    f"Target.from_file: {path!r}: give the time the target shows (FILE@SECONDS); only a "
+                    "frame file of jaxerode run carries its own"
+                )
         if ext in MESH_EXTENSIONS:
-            return Target(time, slot, "sdf", sdf_from_mesh(path, bodies, slot), None, weight)
+            if mesh_as == "sdf":
+                return Target(time, slot, "sdf", sdf_from_mesh(path, bodies, slot), None, weight)
+            if mesh_as != "points":
+                raise ValueError(f"Target.from_file: mesh_as must be 'points' or 'sdf', got {mesh_as!r}")
+            if bodies.ndim != 3:
+                raise ValueError(f"Target.from_file: {path!r}: meshes are 3D, the bodies are {bodies.ndim}D")
+            points, areas = mesh_surface_points(path)
+            return Target(time, slot, "points", points, None, weight, areas)
+        if ext in SVG_EXTENSIONS:
+            if bodies.ndim != 2 or bounds is None:
+                raise ValueError(
+                    f"Target.from_file: {path!r}: an outline SVG needs a 2D scene and its domain"
+                )
+            points, areas = svg_surface_points(path, bounds)
+            # the outlines of the other bodies are not this one's target
+            inside = _in_box(points, bodies, slot)
+            if not inside.any():
+                raise ValueError(f"Target.from_file: {path!r}: no outline lies on body slot {slot}'s grid")
+            return Target(time, slot, "points", points[inside], None, weight, areas[inside])
         if ext in FIELD_EXTENSIONS:
-            return Target(time, slot, "sdf", load_field(path, bodies, slot, field_kind), None, weight)
+            return Target(time, slot, "sdf", load_field(path, bodies, slot, field_kind, body), None, weight)
         if ext in IMAGE_EXTENSIONS:
             if camera is None:
                 raise ValueError(f"Target.from_file: the silhouette {path!r} needs a camera")
@@ -484,5 +641,5 @@ class Target:
                 )
             mask = load_silhouette(path, camera, threshold)
             return Target(time, slot, "silhouette", mask, camera, weight)
-        known = MESH_EXTENSIONS + FIELD_EXTENSIONS + IMAGE_EXTENSIONS
+        known = MESH_EXTENSIONS + SVG_EXTENSIONS + FIELD_EXTENSIONS + IMAGE_EXTENSIONS
         raise ValueError(f"Target.from_file: {path!r} has extension {ext!r}; expected one of {known}")

@@ -8,7 +8,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
-_cache = os.environ.get("JAXERODE_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+# The folder outlives the checkout (a CI machine keeps the user's cache folder between runs of
+# fresh checkouts), so that a second run loads its programs instead of compiling them again.
+_home_cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+_cache = os.environ.get("JAXERODE_JAX_CACHE", os.path.join(_home_cache, "jaxerode", "xla-tests"))
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
 # Commands the tests start in a subprocess use the same folder, not the user's cache.
 os.environ.setdefault("JAXERODE_CACHE", os.path.abspath(_cache))

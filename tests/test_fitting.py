@@ -39,9 +39,11 @@ def _rel_err(values, truth):
     return max(abs(values[k] / v - 1) for k, v in truth.items())
 
 
+@pytest.mark.slow
 def test_erosion_k_and_tau_c_recovered():
     """Erosion k and tau_c from one eroded shape, started from twice and half of them: within 1%
-    in at most 30 Levenberg-Marquardt iterations (forward mode)."""
+    in at most 30 Levenberg-Marquardt iterations (forward mode). (By default the far starts of
+    ``test_fitting_far.py`` cover erosion recovery, at another truth.)"""
     scene = _flume()
     truth = {"erosion.k": 0.02, "erosion.tau_c": 1.5}
     target = _synthetic(scene, truth, 0.2)
@@ -256,7 +258,7 @@ def test_least_squares_jacobian_rule_matches_autodiff():
         return jnp.stack([t[0] ** 2 * t[1], jnp.sin(t[1]), t[0] * jnp.exp(t[1]), t[0]])
 
     theta, v, w = jnp.array([0.3, -1.2]), jnp.array([0.7, 0.4]), jnp.array([1.0, -2.0, 0.5, 3.0])
-    y, lin = jax.linearize(solve._materialised(f), theta)
+    y, lin = jax.linearize(lambda t: solve._materialised(lambda t, _: f(t))(t, None), theta)
     y0, lin0 = jax.linearize(f, theta)
     np.testing.assert_allclose(y, y0, rtol=1e-15)
     np.testing.assert_allclose(lin(v), lin0(v), rtol=1e-14)
@@ -265,10 +267,10 @@ def test_least_squares_jacobian_rule_matches_autodiff():
     )
     assert [e.primitive.name for e in jax.make_jaxpr(lin)(v).eqns] == ["dot_general"]
 
-    rosenbrock = solve._materialised(lambda t: jnp.stack([10 * (t[1] - t[0] ** 2), 1 - t[0]]))
+    rosenbrock = solve._materialised(lambda t, _: jnp.stack([10 * (t[1] - t[0] ** 2), 1 - t[0]]))
     for name in solve.LEAST_SQUARES:
         opt = solve.make_solver(name, rtol=1e-10, atol=1e-12)
-        sol = optx.least_squares(lambda t, _: rosenbrock(t), opt, jnp.array([-1.2, 1.0]), max_steps=100)
+        sol = optx.least_squares(rosenbrock, opt, jnp.array([-1.2, 1.0]), max_steps=100)
         np.testing.assert_allclose(sol.value, [1.0, 1.0], atol=1e-8, err_msg=name)
 
 
@@ -296,7 +298,8 @@ def test_stops_and_errors():
     # no smoke or heat in the flume: buoyancy cannot change the shape
     flat = Problem(scene, {"fluid.buoyancy_density": {"start": 0.0, "transform": "linear"}}, [target])
     result = solve.fit(flat, "levenberg_marquardt", max_steps=10)
-    assert not result.converged and "cannot improve" in result.reason
+    assert not result.converged and result.reason.startswith("flat region: the targets do not change")
+    assert result.standard_errors is None and "unavailable" in result.errors_note
     # an absurd erosion constant sends the level set to infinity
     blowup = Problem(scene, {"erosion.k": {"start": 1e300, "transform": "linear"}}, [target])
     with pytest.raises(solve.FitError, match=r"NaN or infinite at erosion\.k = 1e\+300"):

@@ -88,7 +88,7 @@ def test_sdf_from_mesh_through_frame_matches_sphere(tmp_path):
     for ext in (".obj", ".off"):
         path = tmp_path / f"sphere{ext}"
         mesh.export(path)
-        target = T.Target.from_file(path, 1.5, bodies, slot)
+        target = T.Target.from_file(path, 1.5, bodies, slot, mesh_as="sdf")
         assert target.kind == "sdf" and target.time == 1.5 and target.camera is None
         assert np.max(np.abs(target.data - phi)[near]) < 1e-6
 

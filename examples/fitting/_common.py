@@ -38,10 +38,13 @@ def arguments(name: str, doc: str, **extra) -> argparse.Namespace:
     return args
 
 
-def progress(it: int, loss: float, values: dict) -> None:
-    """A fit callback printing one line per iteration."""
-    text = ", ".join(f"{k} = {float(v):.6g}" for k, v in values.items() if np.ndim(v) == 0)
-    print(f"  iteration {it:3d}: loss {loss:.4e}  {text}", flush=True)
+def progress(p) -> None:
+    """A fit callback printing one line per iteration (``p`` a ``fitting.solve.Progress``)."""
+    text = ", ".join(f"{k} = {float(v):.6g}" for k, v in p.values.items() if np.ndim(v) == 0)
+    mark = "accepted" if p.accepted else "rejected"
+    print(
+        f"  iteration {p.iteration:3d}: loss {p.loss:.4e} {mark}  {text}  ({p.elapsed_s:.0f} s)", flush=True
+    )
 
 
 def synthetic_sdf(scene, truth: dict, time_s: float) -> Target:
