@@ -42,6 +42,12 @@ Cases:
   ``truth_in_se`` how many standard errors the truth lies away; the same from the run's frame
   file (``*_levelset``) and, in 3D, from the mesh's distance on the body grid (``*_mesh_sdf``,
   the earlier way). float32, as a user's run and fit.
+* ``fit_3d``: erosion k and tau_c (truth 0.03 and 1.0 Pa) of the 3D flume (``--fit3d-n``, 48^3
+  fluid cells; an eroding box on a ``--fit3d-cells``, 64^3, body grid; ``--fit3d-steps``, 200
+  steps of 0.005 s) from the OBJ that ``jaxerode run`` wrote, started at 2x k and 0.5x tau_c
+  (one start: screening would add a forward run per start): ``rel_err``, ``iterations``,
+  ``wall_s`` (the fit), ``run_s`` (the run that made the target), ``peak_rss_mb``. float32.
+  Target: the fit under 20 minutes on a 2-core CPU.
 * ``long_rollout_memory``: the peak resident memory of a reverse-mode gradient through ``--mem-steps``
   steps (default 1000) of a 3D flume at 64^3 fluid cells with an eroding block, in a subprocess of
   its own. ``peak_rss_mb`` is that process's peak, compilation included (``rss_before_grad_mb``:
@@ -84,6 +90,7 @@ CASES = (
     "far_start",
     "coverage",
     "mesh_target",
+    "fit_3d",
     "long_rollout_memory",
 )
 QUICK = ("erosion", "arrhenius", "settling", "gradient_cost")
@@ -404,6 +411,56 @@ def mesh_target(ndim: int, max_steps: int) -> dict:
     return row
 
 
+def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
+    """Erosion k and tau_c from the mesh a 3D run wrote (see the module docstring)."""
+    import tempfile
+
+    from fitting import scenes, solve
+    from fitting.problem import Problem
+    from fitting.targets import Target
+
+    truth = {"erosion.k": 0.03, "erosion.tau_c": 1.0}
+    raw = scenes.flume3d(steps, n=n)
+    raw["bodies"][0]["erosion"].update(k=truth["erosion.k"], tau_c=truth["erosion.tau_c"])
+    raw["bodies"][0].update(cells=[cells] * 3, spacing=1.0 / (0.6 * cells))  # a 0.6 m box
+    frame_dt = raw["time"]["frame_dt"]
+    raw["time"] = {"frames": 1, "frame_dt": frame_dt, "dt": raw["time"]["dt"]}
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        scene, run = _run_scene(folder, raw)
+        run_s = time.perf_counter() - t0
+        mesh = os.path.join(run, "meshes", "block_0001.obj")
+        target = Target.from_file(mesh, frame_dt, scene.state.bodies, 0)
+        start = {"erosion.k": 0.06, "erosion.tau_c": 0.5}
+        t1 = time.perf_counter()
+        problem = Problem(scene, start, [target])
+        result = solve.fit(
+            problem,
+            max_steps=max_steps,
+            starts=1,
+            log=lambda text: log(f"  {text}"),
+            callback=lambda p: log(f"  iteration {p.iteration} loss {p.loss:.4g} {p.values}"),
+        )
+        fit_s = time.perf_counter() - t1
+    rel = max(abs(float(result.values[k]) / v - 1) for k, v in truth.items())
+    return {
+        "ndim": 3,
+        "fluid_cells": [n] * 3,
+        "body_cells": [cells] * 3,
+        "steps": steps,
+        "substeps": list(problem.plan.substeps),
+        "truth": truth,
+        "start": start,
+        "rel_err": rel,
+        "converged": result.converged,
+        "reason": result.reason[:200],
+        "iterations": result.iterations,
+        "run_s": round(run_s, 1),
+        "wall_s": round(fit_s, 1),
+        "points": len(target.data),
+    }
+
+
 def gradient_cost(steps: int, repeats: int) -> dict:
     """Compiled gradient time over compiled forward time, reverse and forward mode."""
     jax = _x64()
@@ -599,6 +656,9 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=None, help="checkpoint interval of long_rollout_memory")
     ap.add_argument("--laws", default="erosion,arrhenius,settling", help="laws of far_start")
     ap.add_argument("--seeds", type=int, default=20, help="noise seeds of coverage")
+    ap.add_argument("--fit3d-steps", type=int, default=200, help="steps of fit_3d's rollout")
+    ap.add_argument("--fit3d-n", type=int, default=48, help="fluid cells per axis of fit_3d")
+    ap.add_argument("--fit3d-cells", type=int, default=64, help="body cells per axis of fit_3d")
     ap.add_argument("--child-memory", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_memory:
@@ -639,6 +699,8 @@ def main(argv=None) -> int:
                     row.update(coverage(args.seeds, args.max_steps))
                 elif case == "mesh_target":
                     row.update(mesh_target(steps, args.max_steps))
+                elif case == "fit_3d":
+                    row.update(fit_3d(args.fit3d_steps, args.fit3d_n, args.fit3d_cells, args.max_steps))
                 else:
                     row.update(long_rollout_memory(steps, args.mem_timeout, args.chunk))
             except Exception as e:  # report and go on with the other cases

@@ -21,7 +21,7 @@ import numpy as np
 from jaxerode import bodies as B
 from jaxerode import meshes
 
-from .targets import Camera, body_frame, body_grid
+from .targets import Camera, body_frame, body_grid, outline_shares
 
 
 def _bump(x):
@@ -263,15 +263,9 @@ def target_surface_points(target_sdf, bodies: B.Bodies, slot: int, with_areas: b
         pts, ars = [], []
         for c in meshes.contours(phi, grid, frame):
             closed = len(c) > 1 and np.allclose(c[0], c[-1])
-            seg = np.linalg.norm(np.diff(c, axis=0), axis=-1)
-            share = np.zeros(len(c))
-            share[:-1] += 0.5 * seg
-            share[1:] += 0.5 * seg
-            if closed:
-                share[0] += share[-1]
-                c, share = c[:-1], share[:-1]
+            c = c[:-1] if closed else c  # the repeated end point
             pts.append(c)
-            ars.append(share)
+            ars.append(outline_shares(c, closed))
         points = np.concatenate(pts) if pts else np.zeros((0, 2))
         areas = np.concatenate(ars) if ars else np.zeros(0)
     if len(points) == 0:

@@ -521,7 +521,9 @@ def fit(
     A fit of a few constants first screens ``starts`` starts (the given one and a Latin hypercube
     within a factor ``spread`` of it, each constant within its range): one forward run each,
     with its own substep plan. It fits from the best, and where that run stops without success
-    (a flat region, a bound, no progress) from the next best, up to ``restarts`` more. After
+    (a flat region, a bound, no progress), or converges at a loss above round-off (1e-8 of the
+    best start's: perhaps a local minimum), from the next best, up to ``restarts`` more; the
+    result is the run with the lowest loss (converged before not, at equal loss). After
     every accepted step the substep plan is found again (``Problem.replan``). A fit reports
     ``converged`` only where the solver's tolerance test ended it away from a flat region and
     the range's bounds; the reason says which otherwise.
@@ -539,7 +541,8 @@ def fit(
         errors: compute standard errors (default: for least squares with at most 20 entries).
         starts: starts to screen (default: 8 for at most 4 scalar constants, else 1: the start).
         spread: the screened starts lie within this factor of the start (log constants).
-        restarts: further runs from the next best starts after a run that did not succeed.
+        restarts: further runs from the next best starts after a run that did not succeed or
+            converged above round-off (noisy targets always take them: their loss is never 0).
         seed: the Latin hypercube's random seed.
         log: ``log(text)`` for what the fit is doing between steps (compiling, screening).
 
@@ -569,11 +572,17 @@ def fit(
         raise FitError(_nan_message(problem, theta_start, "loss at every start"))
     runs = [r for r in ranked if math.isfinite(r[0])][: 1 + max(0, int(restarts))]
     best = result = None
+    # a loss this far below the best start's is the target met (round-off); above it a
+    # converged run may sit in a local minimum, and the next start may find a lower one
+    exact = _EXACT * ranked[0][0]
     for run_index, (_, _, y0) in enumerate(runs, 1):
         if run_index > 1:
-            say(
-                f"run {run_index - 1} did not succeed ({result.reason}); fitting again from the next best start"
+            why = (
+                f"converged at loss {best.loss:.3g}, above round-off: it may be a local minimum"
+                if best.converged
+                else f"did not succeed ({result.reason})"
             )
+            say(f"run {run_index - 1} {why}; fitting again from the next best start")
         result = _solve_one(
             problem,
             solver,
@@ -591,9 +600,9 @@ def fit(
             len(runs),
             say,
         )
-        if best is None or result.loss < best.loss or (result.converged and not best.converged):
+        if best is None or _better(result, best):
             best = result
-        if best.converged:
+        if best.converged and best.loss <= exact:
             break
     best.start = problem.values(theta_start)
     best.wall_s = time.perf_counter() - wall0
@@ -602,6 +611,18 @@ def fit(
         problem.replan(best.theta)
     best.iou, best.soft_iou = problem.iou(best.theta), problem.iou(best.theta, soft=True)
     return best
+
+
+# See fit: a final loss below this share of the best screened start's is taken as exact.
+_EXACT = 1e-8
+
+
+def _better(a: FitResult, b: FitResult) -> bool:
+    """Whether run ``a`` beats run ``b``: a clearly lower loss, or about the same loss and
+    converged where ``b`` is not."""
+    if a.loss < b.loss * (1 - 1e-6):
+        return True
+    return a.converged and not b.converged and a.loss <= b.loss * (1 + 1e-6)
 
 
 def _compiled_steps(problem, solver, mode, least_squares, rtol, atol):

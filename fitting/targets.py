@@ -343,6 +343,21 @@ def mesh_surface_points(path_or_mesh) -> tuple[np.ndarray, np.ndarray]:
     return points[keep], areas[keep]
 
 
+def outline_shares(points, closed: bool) -> np.ndarray:
+    """Each point's share of a 2D outline's length (half of its two segments'; ``(P,)``, the
+    points' length units): the weights that make a sum over the points an integral over the
+    outline. ``closed``: the last point joins the first (not repeated)."""
+    ring = np.concatenate([points, points[:1]]) if closed else points
+    seg = np.linalg.norm(np.diff(ring, axis=0), axis=-1)
+    share = np.zeros(len(ring))
+    share[:-1] += 0.5 * seg
+    share[1:] += 0.5 * seg
+    if closed:
+        share[0] += share[-1]
+        share = share[:-1]
+    return share
+
+
 def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
     """The vertices (``(P, 2)``, WORLD length) of the outlines in an SVG that ``jaxerode run``
     wrote (``contours/frame_NNNN.svg``: paths of ``M``/``L`` points, ``Z`` closing, in world units
@@ -367,16 +382,8 @@ def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
             nums = re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", sub)
             xy = np.asarray(nums, float).reshape(-1, 2)
             c = np.stack([xy[:, 0] + x0, y1 - xy[:, 1]], -1)
-            ring = np.concatenate([c, c[:1]]) if closed else c
-            seg = np.linalg.norm(np.diff(ring, axis=0), axis=-1)
-            share = np.zeros(len(ring))
-            share[:-1] += 0.5 * seg
-            share[1:] += 0.5 * seg
-            if closed:
-                share[0] += share[-1]
-                share = share[:-1]
             pts.append(c)
-            ars.append(share)
+            ars.append(outline_shares(c, closed))
     if not pts:
         raise ValueError(f"load_svg: {path!r} holds no outline (no <path> with points)")
     return np.concatenate(pts), np.concatenate(ars)
