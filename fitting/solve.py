@@ -521,8 +521,8 @@ def fit(
     A fit of a few constants first screens ``starts`` starts (the given one and a Latin hypercube
     within a factor ``spread`` of it, each constant within its range): one forward run each,
     with its own substep plan. It fits from the best, and where that run stops without success
-    (a flat region, a bound, no progress), or converges at a loss above round-off (1e-8 of the
-    best start's: perhaps a local minimum), from the next best, up to ``restarts`` more; the
+    (a flat region, a bound, no progress), or converges at a loss above round-off (``atol``, or
+    1e-8 of the best start's: perhaps a local minimum), from the next best, up to ``restarts`` more; the
     result is the run with the lowest loss (converged before not, at equal loss). After
     every accepted step the substep plan is found again (``Problem.replan``). A fit reports
     ``converged`` only where the solver's tolerance test ended it away from a flat region and
@@ -574,7 +574,7 @@ def fit(
     best = result = None
     # a loss this far below the best start's is the target met (round-off); above it a
     # converged run may sit in a local minimum, and the next start may find a lower one
-    exact = _EXACT * ranked[0][0]
+    exact = max(_EXACT * ranked[0][0], atol)
     for run_index, (_, _, y0) in enumerate(runs, 1):
         if run_index > 1:
             why = (
@@ -613,7 +613,7 @@ def fit(
     return best
 
 
-# See fit: a final loss below this share of the best screened start's is taken as exact.
+# See fit: a final loss below this share of the best screened start's (or atol) is taken as exact.
 _EXACT = 1e-8
 
 
