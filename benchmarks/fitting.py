@@ -238,12 +238,13 @@ def _far_starts(truth: dict) -> list[dict]:
     return out
 
 
-def far_start(law: str, max_steps: int) -> dict:
+def far_start(law: str, max_steps: int, max_truths: int = 3) -> dict:
     """Recovery from far starts at three truths (see the module docstring)."""
     _x64()
     from fitting import solve
 
     truths, tol = FAR_LAWS[law]
+    truths = truths[:max_truths]
     names = {
         "erosion": ("erosion.k", "erosion.tau_c"),
         "arrhenius": ("acid.A", "acid.B"),
@@ -274,6 +275,7 @@ def far_start(law: str, max_steps: int) -> dict:
     walls = [f[2] for f in fits]
     return {
         "law": law,
+        "truths": [dict(zip(names, v)) for v in truths],
         "share_recovered": sum(f[0] for f in fits) / len(fits),
         "fits": len(fits),
         "tolerance": tol,
@@ -655,6 +657,7 @@ def main(argv=None) -> int:
     ap.add_argument("--mem-timeout", type=float, default=3600.0, help="seconds per long_rollout_memory run")
     ap.add_argument("--chunk", type=int, default=None, help="checkpoint interval of long_rollout_memory")
     ap.add_argument("--laws", default="erosion,arrhenius,settling", help="laws of far_start")
+    ap.add_argument("--far-truths", type=int, default=3, help="truths per law of far_start (the first N)")
     ap.add_argument("--seeds", type=int, default=20, help="noise seeds of coverage")
     ap.add_argument("--fit3d-steps", type=int, default=200, help="steps of fit_3d's rollout")
     ap.add_argument("--fit3d-n", type=int, default=48, help="fluid cells per axis of fit_3d")
@@ -694,7 +697,7 @@ def main(argv=None) -> int:
                 elif case == "gradient_cost":
                     row.update(gradient_cost(args.grad_steps, repeats))
                 elif case == "far_start":
-                    row.update(far_start(steps, args.max_steps))
+                    row.update(far_start(steps, args.max_steps, args.far_truths))
                 elif case == "coverage":
                     row.update(coverage(args.seeds, args.max_steps))
                 elif case == "mesh_target":

@@ -449,15 +449,17 @@ def profile_intervals(
     return out, f"profile likelihood at {level:g}, s^2 from {m} residual entries that carry signal"
 
 
-def _latin_hypercube(problem, count: int, spread: float, seed: int) -> list[np.ndarray]:
+def _latin_hypercube(problem, count: int, spread: float, seed: int, theta_start) -> list[np.ndarray]:
     """``count`` starts (thetas) by Latin hypercube sampling of each constant within a factor
-    ``spread`` of its start (log-uniform for the log transform), clipped to its range."""
+    ``spread`` of its value at ``theta_start`` (log-uniform for the log transform), clipped to
+    its range."""
     rng = np.random.default_rng(seed)
     items = problem.parameters.items
+    start = problem.values(np.asarray(theta_start))
     cols = []
     for f in items:
         u = (rng.permutation(count) + rng.uniform(size=count)) / count
-        x0 = float(f.start)
+        x0 = float(start[f.name])
         if f.transform == "log":
             x = x0 * np.exp(math.log(spread) * (2 * u - 1))
         elif f.transform == "bounded":
@@ -566,7 +568,7 @@ def fit(
     say("compiling the rollout (the first evaluation)...")
     candidates = [theta_start]
     if starts > 1:
-        candidates += _latin_hypercube(problem, starts - 1, spread, seed)
+        candidates += _latin_hypercube(problem, starts - 1, spread, seed, theta_start)
     ranked = _screen(problem, candidates, say if starts > 1 else None)
     if not math.isfinite(ranked[0][0]):
         raise FitError(_nan_message(problem, theta_start, "loss at every start"))
