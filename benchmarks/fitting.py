@@ -424,7 +424,7 @@ def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
     truth = {"erosion.k": 0.03, "erosion.tau_c": 1.0}
     raw = scenes.flume3d(steps, n=n)
     raw["bodies"][0]["erosion"].update(k=truth["erosion.k"], tau_c=truth["erosion.tau_c"])
-    raw["bodies"][0].update(cells=[cells] * 3, spacing=1.0 / (0.6 * cells))  # a 0.6 m box
+    raw["bodies"][0].update(cells=[cells] * 3, spacing=0.6 / cells)  # a 0.6 m box
     frame_dt = raw["time"]["frame_dt"]
     raw["time"] = {"frames": 1, "frame_dt": frame_dt, "dt": raw["time"]["dt"]}
     with tempfile.TemporaryDirectory() as folder:
