@@ -42,7 +42,7 @@ Cases:
   ``truth_in_se`` how many standard errors the truth lies away; the same from the run's frame
   file (``*_levelset``) and, in 3D, from the mesh's distance on the body grid (``*_mesh_sdf``,
   the earlier way). float32, as a user's run and fit.
-* ``fit_3d``: erosion k and tau_c (truth 0.03 and 1.0 Pa) of the 3D flume (``--fit3d-n``, 48^3
+* ``fit_3d``: erosion k and tau_c (truth 0.005 and 1.0 Pa) of the 3D flume (``--fit3d-n``, 48^3
   fluid cells; an eroding box on a ``--fit3d-cells``, 64^3, body grid; ``--fit3d-steps``, 200
   steps of 0.005 s) from the OBJ that ``jaxerode run`` wrote, started at 2x k and 0.5x tau_c
   (one start: screening would add a forward run per start): ``rel_err``, ``iterations``,
@@ -421,7 +421,8 @@ def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
     from fitting.problem import Problem
     from fitting.targets import Target
 
-    truth = {"erosion.k": 0.03, "erosion.tau_c": 1.0}
+    # weaker than the 2D truths: at k = 0.03 the block erodes away within the 200 steps
+    truth = {"erosion.k": 0.005, "erosion.tau_c": 1.0}
     raw = scenes.flume3d(steps, n=n)
     raw["bodies"][0]["erosion"].update(k=truth["erosion.k"], tau_c=truth["erosion.tau_c"])
     raw["bodies"][0].update(cells=[cells] * 3, spacing=0.6 / cells)  # a 0.6 m box
@@ -433,7 +434,7 @@ def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
         run_s = time.perf_counter() - t0
         mesh = os.path.join(run, "meshes", "block_0001.obj")
         target = Target.from_file(mesh, frame_dt, scene.state.bodies, 0)
-        start = {"erosion.k": 0.06, "erosion.tau_c": 0.5}
+        start = {"erosion.k": 2 * truth["erosion.k"], "erosion.tau_c": 0.5 * truth["erosion.tau_c"]}
         t1 = time.perf_counter()
         problem = Problem(scene, start, [target])
         result = solve.fit(
