@@ -442,7 +442,9 @@ def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
             max_steps=max_steps,
             starts=1,
             log=lambda text: log(f"  {text}"),
-            callback=lambda p: log(f"  iteration {p.iteration} loss {p.loss:.4g} {p.values}"),
+            callback=lambda p: log(
+                f"  [{p.elapsed_s:.0f} s] iteration {p.iteration} loss {p.loss:.4g} {p.values}"
+            ),
         )
         fit_s = time.perf_counter() - t1
     rel = max(abs(float(result.values[k]) / v - 1) for k, v in truth.items())
