@@ -127,15 +127,23 @@ def _surface_motion(state, params, config):
     return rates, jnp.max(top.reshape(top.shape[0], -1), axis=1)
 
 
+def _moving_bodies(config: world.Config, state: world.State):
+    """``(bodies on the host, None)`` where the bodies' surfaces can move, else ``(None, zeros)``
+    with one zero per body slot (none without bodies): what the speed and rate bounds return."""
+    if config.bodies is None or state.bodies is None:
+        return None, np.zeros(0)
+    b = jax.device_get(state.bodies)
+    if not config.moves_surfaces:
+        return None, np.zeros(b.capacity)
+    return b, None
+
+
 def surface_speeds(config: world.Config, params: world.Params, state: world.State) -> np.ndarray:
     """Per body slot, the fastest speed of its surface (world length/time) on ``state``: its
     ``speed`` plus, with erosion or deposition, what the flow and the suspension give it now."""
-    settings = config.bodies
-    if settings is None or state.bodies is None:
-        return np.zeros(0)
-    b = jax.device_get(state.bodies)
-    if not config.moves_surfaces:
-        return np.zeros(b.capacity)
+    b, still = _moving_bodies(config, state)
+    if b is None:
+        return still
     if _phenomena(config):
         return np.asarray(_surface_motion(state, params, config=config)[1], np.float64)
     return np.where(np.asarray(b.active), np.abs(np.asarray(params.body_speed, np.float64)), 0.0)
@@ -147,12 +155,9 @@ def levelset_rates(config: world.Config, params: world.Params, state: world.Stat
     substeps, see :func:`jaxerode.bodies.advance_surfaces`). With erosion or deposition the speed
     is the one the flow and the suspension of ``state`` give (equations 8 and 11), cell by cell.
     Zeros when the surfaces do not move."""
-    settings = config.bodies
-    if settings is None or state.bodies is None:
-        return np.zeros(0)
-    b = jax.device_get(state.bodies)
-    if not config.moves_surfaces:
-        return np.zeros(b.capacity)
+    b, still = _moving_bodies(config, state)
+    if b is None:
+        return still
     if _phenomena(config):
         rates = np.asarray(_surface_motion(state, params, config=config)[0], np.float64)
         return np.where(np.asarray(b.active), rates, 0.0)
