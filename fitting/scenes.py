@@ -12,13 +12,18 @@ import copy
 from jaxerode import scene as sc
 
 
-def flume(steps: int = 20, k: float = 0.02, tau_c: float = 1.5, dt: float = 0.01) -> dict:
-    """2D: a channel flow (inflow 1 m/s) over a block that erodes (paper 5.1). SI units."""
+def flume(steps: int = 20, k: float = 0.02, tau_c: float = 1.5, dt: float = 0.01, scale: int = 1) -> dict:
+    """2D: a channel flow (inflow 1 m/s) over a block that erodes (paper 5.1). SI units.
+
+    ``scale`` refines both grids by that factor (fluid 32x16 cells, body 24x20 cells of 1/64 m at
+    1); the shear is sampled 1/32 m off the surface at every scale (``erosion.distance_m``), so a
+    finer scene has the same physics. ``steps`` and ``dt`` are the caller's (scale them too)."""
     return {
         "scene": {"name": "fit_flume", "description": "a block eroding in a channel flow"},
-        "grid": {"shape": [32, 16], "size": [1.0, 0.5]},
+        "grid": {"shape": [32 * scale, 16 * scale], "size": [1.0, 0.5]},
         "time": {"frames": 1, "frame_dt": dt * steps, "dt": dt},
         "fluid": {"pressure_predictor": False},
+        "erosion": {"distance_m": 1 / 32},
         "boundaries": {
             "x_lower": {"kind": "inflow", "speed": 1.0},
             "x_upper": "open",
@@ -27,8 +32,8 @@ def flume(steps: int = 20, k: float = 0.02, tau_c: float = 1.5, dt: float = 0.01
         "bodies": [
             {
                 "name": "block",
-                "cells": [24, 20],
-                "spacing": 1 / 64,
+                "cells": [24 * scale, 20 * scale],
+                "spacing": 1 / (64 * scale),
                 "position": [0.4, 0.1],
                 "shape": {"type": "box", "half_size": [0.1, 0.07]},
                 "erosion": {"k": k, "tau_c": tau_c, "K": 1.0, "m": 0.5},
@@ -43,6 +48,7 @@ def flume3d(steps: int, n: int = 64, dt: float = 0.005) -> dict:
     raw = flume(steps=steps, dt=dt)
     raw["scene"] = {"name": "fit_flume3d", "description": "a block eroding in a 3D channel flow"}
     raw["grid"] = {"shape": [n, n, n], "size": [1.0, 1.0, 1.0]}
+    raw.pop("erosion")  # l is one fluid cell, as in the benchmarks' recorded figures
     for side in ("z_lower", "z_upper"):
         raw["boundaries"][side] = {"kind": "wall", "slip": True}
     body = raw["bodies"][0]

@@ -652,6 +652,7 @@ def _body_name(v, path, ctx):
 EROSION = {
     "shear": Key(string(erosion_law.SHEAR), "tangential"),
     "distance": Key(POSITIVE, 1.0),
+    "distance_m": Key(POSITIVE),
     "band": Key(POSITIVE, 3.0),
     "smooth": Key(NONNEGATIVE, 0.0),
 }
@@ -742,6 +743,7 @@ SEDIMENT = {
     "n": Key(POSITIVE, 5.0),
     "exchange": Key(boolean(), True),
     "distance": Key(POSITIVE, 1.0),
+    "distance_m": Key(POSITIVE),
     "ground": Key(vector(string(), length=None), ()),
 }
 
@@ -775,6 +777,7 @@ REACTION = {
 ACID = {
     "reaction": Key(table(REACTION)),
     "distance": Key(POSITIVE, 1.0),
+    "distance_m": Key(POSITIVE),
     "band": Key(POSITIVE, 3.0),
     "etch_width": Key(POSITIVE, 1.5),
     "heat": Key(ANY_NUMBER, 0.0),
@@ -1091,7 +1094,7 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
     obstacles = tuple(_obstacle(ob, f"obstacles[{i}]", ctx) for i, ob in enumerate(top["obstacles"]))
     built = _build_bodies(top["solids"], top["bodies"], raw, grid, ctx)
     erosion = _erosion(top["erosion"], built, raw, ctx)
-    sediment, sediment_params = _sediment(top["sediment"], built, ctx)
+    sediment, sediment_params = _sediment(top["sediment"], built, raw, ctx)
     acid, acid_params, bubbles, bubble_params = _acid(
         top["acid"], top["bubbles"], top["bodies"], built, raw, ctx
     )
@@ -1918,11 +1921,24 @@ def _erosion(t, built: _BuiltBodies, raw, ctx) -> erosion_law.ErosionConfig | No
         return None
     t = t or {k: key.default for k, key in EROSION.items()}
     return erosion_law.ErosionConfig(
-        shear=t["shear"], distance=t["distance"], band=t["band"], smooth=t["smooth"]
+        shear=t["shear"], band=t["band"], smooth=t["smooth"], **_distance("erosion", t, raw, ctx)
     )
 
 
-def _sediment(t, built: _BuiltBodies, ctx):
+def _distance(section: str, t, raw, ctx) -> dict:
+    """A law's sampling distance: ``distance`` (fluid cells) or ``distance_m`` (world length), not both."""
+    given = raw.get(section) if isinstance(raw.get(section), dict) else {}
+    if "distance" in given and "distance_m" in given:
+        ctx.fail(
+            f"{section}.distance_m",
+            t["distance_m"],
+            f"and {section}.distance = {t['distance']:g} both set the sampling distance: give one "
+            "(distance in fluid cells, distance_m in world length)",
+        )
+    return {"distance": t["distance"], "distance_m": t["distance_m"]}
+
+
+def _sediment(t, built: _BuiltBodies, raw, ctx):
     """``[sediment]`` and the bodies' ``ground`` flags -> (SedimentConfig, make_params arguments),
     or (None, None) without a ``[sediment]`` section."""
     if t is None:
@@ -1958,7 +1974,7 @@ def _sediment(t, built: _BuiltBodies, ctx):
         hindered=t["hindered"],
         ground=tuple(sorted(set(slots))),
         exchange=t["exchange"],
-        distance=t["distance"],
+        **_distance("sediment", t, raw, ctx),
     )
     params = {k: t[k] for k in ("radius", "particle_density", "fluid_density", "viscosity", "c_max", "n")}
     return config, params
@@ -2020,7 +2036,7 @@ def _acid(t, bubbles_t, bodies_t, built: _BuiltBodies, raw, ctx):
         temperature=r["temperature"],
     )
     config = acid_law.AcidConfig(
-        reaction=reaction, distance=t["distance"], band=t["band"], etch_width=t["etch_width"]
+        reaction=reaction, band=t["band"], etch_width=t["etch_width"], **_distance("acid", t, raw, ctx)
     )
     capacity = built.settings.capacity
     per_body = {

@@ -124,3 +124,29 @@ def test_erosion_config_checks():
         je.Config(g, erosion=E.ErosionConfig())
     with pytest.raises(ValueError, match="erosion.tau_c"):
         E.make_params(2, (8, 8), tau_c=np.zeros((3, 8, 8)))
+
+
+@pytest.mark.parametrize("n", [32, 64])
+def test_shear_distance_in_metres_is_resolution_independent(n):
+    """A wall-bounded shear flow ``u_x = G d - C d^2`` (``d`` the height above the slab): the shear
+    rate at ``l`` is ``theta = G - C l`` (equation 9). With ``distance_m`` the sampled point, and so
+    the stress, is the same on a 32- and a 64-cell fluid grid (within the linear interpolation's
+    ``C h^2 / 4``); with the paper's one fluid cell ``l = h``, so refining the grid raises the stress."""
+    G, C, ell = 2.0, 4.0, 0.05
+    g = je.Grid((n, n), 1.0 / n, periodic=(True, False))
+    bcs = ((je.Side("periodic"), je.Side("periodic")), (je.Side(slip=True), je.Side(slip=True)))
+    d = np.asarray(g.face_centres(0))[..., 1] - Y0
+    u = (jnp.asarray(G * d - C * d**2), jnp.zeros(g.face_shape(1)))
+    bodies = _slab_problem()[1].bodies
+    p = E.make_params(1, (NBX, NBY), k=1.0, K=1.0, m=1.0)
+    near = np.abs(np.asarray(bodies.phi[0])) < HB
+    metres = E.shear_stress(bodies, u, g, bcs, p, E.ErosionConfig(distance_m=ell))[0][near]
+    np.testing.assert_allclose(metres, G - C * ell, rtol=C / n**2 / 4 / (G * ell - C * ell**2) + 1e-6)
+    cells = E.shear_stress(bodies, u, g, bcs, p, E.ErosionConfig(distance=1.0))[0][near]
+    np.testing.assert_allclose(cells, G - C / n, rtol=C / n**2 / 4 / (G / n - C / n**2) + 1e-6)
+    assert abs(G - C / n - (G - C * ell)) > 0.05  # the two settings differ by more than the tolerance
+
+
+def test_distance_m_config_checks():
+    with pytest.raises(ValueError, match="ErosionConfig.distance_m must be positive"):
+        E.ErosionConfig(distance_m=0.0)

@@ -120,6 +120,8 @@ def test_erosion_and_sediment_keys_build_config_and_params():
         field="sediment", hindered="richardson_zaki", ground=(1,), exchange=True, distance=1.25
     )
     assert cfg.moves_surfaces and not cfg.bodies.move_surfaces  # the phenomena move them, not a speed
+    metres = edit(edit(FLUME, "erosion.distance", ...), "erosion.distance_m", 0.02)
+    assert sc.parse_scene(metres, source="f.toml").config.erosion.distance_m == 0.02
     e = p.erosion
     # the block erodes; the bed and the spare slot have k = 0 (and the defaults of the others)
     np.testing.assert_allclose(e.k, [0.02, 0.0, 0.0])
@@ -214,6 +216,12 @@ BAD = [
     ("erosion.sheer", "full", "f.toml: erosion.sheer = \"full\": unknown key; did you mean 'shear'?"),
     ("erosion.shear", "normal", 'erosion.shear = "normal": must be one of "tangential", "full"'),
     ("erosion.distance", 0, "erosion.distance = 0.0: must be positive"),
+    (
+        "erosion.distance_m",
+        0.02,
+        "erosion.distance_m = 0.02: and erosion.distance = 1.5 both set the sampling distance: give one",
+    ),
+    ("sediment.distance_m", -1, "sediment.distance_m = -1.0: must be positive"),
     ("erosion.smooth", -1.0, "erosion.smooth = -1.0: must be >= 0"),
     ("bodies.0.erosion.kk", 1.0, "bodies[0].erosion.kk = 1.0: unknown key; did you mean 'k'?"),
     ("bodies.0.erosion.k", ..., "bodies[0].erosion.k: missing (required)"),

@@ -47,6 +47,7 @@ from jaxtyping import Array, Float
 
 from .. import bodies as solid
 from ..grid import Grid
+from . import check_distance, sampling_length
 from .sediment import sample_cells, splat_cells
 
 
@@ -85,6 +86,7 @@ class AcidConfig:
         reaction: the stoichiometry table.
         distance: where concentration and temperature are sampled and exchange happens, in fluid
             cells outside the surface.
+        distance_m: the same in world length (overrides ``distance``; resolution-independent).
         band: body cells either side of the surface where the speed is computed.
         etch_width: half-width of the surface layer whose density the ``etch`` share lowers, in
             body cells.
@@ -94,9 +96,11 @@ class AcidConfig:
     distance: float = 1.0
     band: float = 3.0
     etch_width: float = 1.5
+    distance_m: float | None = None
 
     def __post_init__(self):
-        for name in ("distance", "band", "etch_width"):
+        check_distance(self, "AcidConfig")
+        for name in ("band", "etch_width"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"AcidConfig.{name} must be positive, got {getattr(self, name)!r}")
 
@@ -168,7 +172,7 @@ def _flux(bodies: solid.Bodies, scalars, grid: Grid, params: AcidParams, config:
     one fluid cell outside its nearest surface point, and the band mask where the laws act."""
     d = bodies.ndim
     pad = (1,) * d
-    points, _ = solid.surface_points(bodies, config.distance * grid.min_spacing)
+    points, _ = solid.surface_points(bodies, sampling_length(config, grid))
     acid = jnp.maximum(sample_cells(scalars[config.reaction.acid], grid, points), 0.0)
     if config.reaction.temperature is None:
         temp = params.temperature
@@ -257,7 +261,7 @@ def exchange(
     h_new = jax.vmap(solid.inside_fraction)(after.phi, after.spacing)
     mass = (before.density * h_old - after.density * h_new) * cell.reshape((-1,) + pad)
     moles = jnp.where(before.active.reshape((-1,) + pad), mass / params.molar_mass.reshape((-1,) + pad), 0.0)
-    points, _ = solid.surface_points(after, config.distance * grid.min_spacing)
+    points, _ = solid.surface_points(after, sampling_length(config, grid))
     dtype = scalars[config.reaction.acid].dtype
     per_volume = splat_cells(moles, grid, points, dtype) / grid.cell_volume
     out = dict(scalars)

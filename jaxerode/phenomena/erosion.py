@@ -5,7 +5,8 @@ At every body cell near the surface (within ``band`` cells):
 
 * the outward normal ``n = grad phi / |grad phi|`` (body grid, central differences) in world axes;
 * the surface point ``x_s = x - phi n`` and the fluid velocity sampled a distance ``l`` outside it,
-  at ``x_s + l n`` (``l`` one fluid cell by default, as in the paper);
+  at ``x_s + l n`` (``l`` one fluid cell by default, as in the paper; ``distance_m`` sets it in world
+  length instead, so that a finer grid samples the same point and gives the same shear);
 * the relative velocity ``v_rel = u(x_s + l n) - (v0 + omega x (x_s - x0))`` (equation 6 for the
   surface's own motion). By default only its tangential part counts (``shear="tangential"``): shear
   is the rate of sliding parallel to the surface, and the normal part of a flow at ``l`` measures
@@ -35,6 +36,7 @@ from .. import bodies as solid
 from ..boundary import Boundaries
 from ..fluid.advect import velocity_sampler
 from ..grid import Grid
+from . import check_distance, sampling_length
 
 SHEAR = ("tangential", "full")
 
@@ -46,6 +48,7 @@ class ErosionConfig:
     Attributes:
         shear: ``"tangential"`` (default) or ``"full"`` relative velocity in equation (9).
         distance: ``l`` in fluid cells (the paper: one).
+        distance_m: ``l`` in world length (overrides ``distance``; resolution-independent).
         band: body cells either side of the surface where the speed is computed (0 elsewhere).
         smooth: width of the softplus that replaces ``max(tau - tau_c, 0)`` (stress); 0 is exact.
     """
@@ -54,13 +57,14 @@ class ErosionConfig:
     distance: float = 1.0
     band: float = 3.0
     smooth: float = 0.0
+    distance_m: float | None = None
 
     def __post_init__(self):
         if self.shear not in SHEAR:
             raise ValueError(f"ErosionConfig.shear must be one of {SHEAR}, got {self.shear!r}")
-        for name in ("distance", "band"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ErosionConfig.{name} must be positive, got {getattr(self, name)!r}")
+        check_distance(self, "ErosionConfig")
+        if not self.band > 0:
+            raise ValueError(f"ErosionConfig.band must be positive, got {self.band!r}")
         if self.smooth < 0:
             raise ValueError(f"ErosionConfig.smooth must be >= 0, got {self.smooth!r}")
 
@@ -119,7 +123,7 @@ def shear_stress(
     d = bodies.ndim
     pad = (1,) * d
     surface, n = solid.surface_points(bodies)
-    ell = config.distance * grid.min_spacing
+    ell = sampling_length(config, grid)
     v_fluid = velocity_sampler(grid, bcs, u)(surface + ell * n)
     x0 = bodies.frame.translation.reshape((-1,) + pad + (d,))
     v0 = bodies.velocity.reshape((-1,) + pad + (d,))

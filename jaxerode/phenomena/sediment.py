@@ -38,6 +38,7 @@ from jaxtyping import Array, Float
 from .. import bodies as solid
 from ..boundary import Boundaries
 from ..grid import Grid, divergence, take
+from . import check_distance, sampling_length
 
 HINDERED = ("paper", "richardson_zaki")
 
@@ -53,6 +54,7 @@ class SedimentConfig:
         exchange: bodies whose mass changes go to or come from the field (erosion suspends, deposition
             takes); default: every body.
         distance: where the field is sampled and mass is exchanged, in fluid cells outside the surface.
+        distance_m: the same in world length (overrides ``distance``; resolution-independent).
         conservative: carry the field with the flow in flux form (first-order upwind, mass
             conserved exactly) rather than with ``Config.advection`` (not conservative).
     """
@@ -63,13 +65,13 @@ class SedimentConfig:
     exchange: bool = True
     distance: float = 1.0
     conservative: bool = True
+    distance_m: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "ground", tuple(int(i) for i in self.ground))
         if self.hindered not in HINDERED:
             raise ValueError(f"SedimentConfig.hindered must be one of {HINDERED}, got {self.hindered!r}")
-        if not self.distance > 0:
-            raise ValueError(f"SedimentConfig.distance must be positive, got {self.distance!r}")
+        check_distance(self, "SedimentConfig")
 
 
 class SedimentParams(eqx.Module):
@@ -222,7 +224,7 @@ def deposition_velocity(
     on bodies that are not ground and away from the surface."""
     d = bodies.ndim
     pad = (1,) * d
-    points, n = solid.surface_points(bodies, config.distance * grid.min_spacing)
+    points, n = solid.surface_points(bodies, sampling_length(config, grid))
     s_out = sample_cells(S, grid, points)
     w = settling_speed(s_out, gravity, params, config.hindered)
     rho_g = jnp.maximum(bodies.density, 1e-30)
@@ -257,6 +259,6 @@ def exchange_mass(
     h_new = jax.vmap(inside)(after.phi, after.spacing)
     lost = before.density * (h_old - h_new) * cell.reshape((-1,) + pad)
     lost = jnp.where(before.active.reshape((-1,) + pad), lost, 0.0)
-    points, _ = solid.surface_points(after, config.distance * grid.min_spacing)
+    points, _ = solid.surface_points(after, sampling_length(config, grid))
     gained = splat_cells(lost, grid, points, S.dtype)
     return S + gained / grid.cell_volume
