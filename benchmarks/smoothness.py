@@ -21,6 +21,7 @@ Variants: ``exact`` (the paper's ``max(tau - tau_c, 0)``, the scene's default) a
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -43,9 +44,9 @@ from fitting.targets import Target  # noqa: E402
 TAU_C, TRUTH, DT = 1.5, 1.6, 0.002
 
 
-def variant(smooth: float, steps: int) -> dict:
+def variant(smooth: float, steps: int, edits: dict) -> dict:
     raw = scenes.flume(steps=steps, dt=DT)
-    scene = scenes.parse(raw, **({"erosion.smooth": smooth} if smooth else {}))
+    scene = scenes.parse(raw, **({"erosion.smooth": smooth} if smooth else {}), **edits)
     t_end = steps * DT
     target = Target(t_end, 0, "sdf", np.asarray(simulate_at(scene, {"erosion.tau_c": TRUTH}, t_end).phi[0]))
     free = {"erosion.tau_c": {"start": TAU_C, "transform": "linear"}}
@@ -70,13 +71,19 @@ def main(argv=None) -> int:
     ap.add_argument("--smooth", default="0.05,0.2", help="softplus widths (Pa) besides the exact law")
     ap.add_argument("--points", type=int, default=11, help="sweep points 1e-4 relative apart")
     ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument(
+        "--edits",
+        default="{}",
+        help="scene edits for every variant, JSON of dotted paths: '{\"fluid.pressure.rtol\": 1e-10}'",
+    )
     args = ap.parse_args(argv)
+    edits = json.loads(args.edits)
     info = machine()
     for smooth in [0.0] + [float(s) for s in args.smooth.split(",") if s]:
         name = "exact" if smooth == 0 else f"smooth_{smooth:g}"
         log(f"{name}: compiling, gradient and central differences ...")
         t0 = time.perf_counter()
-        v = variant(smooth, args.steps)
+        v = variant(smooth, args.steps, edits)
         half = args.points // 2
         ts = TAU_C * (1 + 1e-4 * np.arange(-half, half + 1))
         values = np.array([float(v["loss"](t)) for t in ts])
@@ -86,6 +93,7 @@ def main(argv=None) -> int:
                 "case": "smoothness",
                 "variant": name,
                 "smooth_pa": smooth,
+                "edits": edits,
                 "steps": args.steps,
                 "grad": v["grad"],
                 "fd": v["fd"],

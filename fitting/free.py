@@ -47,7 +47,10 @@ _BODY_LAWS = {
         "m": ("log", (0.05, 3.0), "1"),
         "a": ("log", (0.2, 5.0), "1"),
         "tau_c": ("log", (1e-4, 1e4), "stress"),
-        # unbounded: a bounded map slowed art direction's L-BFGS (IoU 0.84 against 0.95 in 60 steps)
+        # Unbounded by default: in 60 L-BFGS steps a range (1e-4..1e4 or 1e-2..1e3 Pa) lowered the
+        # synthetic-map test's IoU (tests/test_fitting.py) from 0.95 to 0.85-0.87, though 1e-2..1e3
+        # raised a drawn target's (tests/data/art_bite_downstream.png) from 0.941 to 0.960; art
+        # direction passes that range itself (examples/fitting/art_direct.py).
         "tau_c_map": ("log", None, "stress, per body cell"),
     },
     "acid": {

@@ -6,7 +6,7 @@ The 2D flume of ``fitting.scenes.flume`` with a stronger, longer flow (k = 0.06,
 0.01 s), seen by a 2D orthographic camera over the body grid's box. The target is the PNG
 ``target_silhouette.png`` (drawn by ``make_target.py``: the block with a round bite out of its
 upstream top corner). The free parameter is the critical shear-stress map ``erosion.tau_c_map`` (one
-value per body cell, log transform), started uniform at a stress that the flow barely exceeds, and
+value per body cell, log transform bounded to 0.01..1000 Pa, ``--bounds``), started uniform at a stress that the flow barely exceeds, and
 fitted with L-BFGS in reverse mode on the silhouette residual. The threshold ``max(tau - tau_c, 0)``
 is replaced by a softplus of width ``--smooth`` (the scene's ``erosion.smooth``) so that cells the
 flow does not yet erode still have a gradient. The silhouette's soft edge is ``--width`` body cells
@@ -14,6 +14,11 @@ flow does not yet erode still have a gradient. The silhouette's soft edge is ``-
 near 0.9); the IoU of the thresholded masks is printed too.
 
     python examples/fitting/art_direct.py [--out out/fitting/art_direct] [--max-steps 60]
+        [--target tests/data/art_groove.png] [--scale 2]
+
+``--target`` takes another drawn target (``tests/data/art_bite_downstream.png`` and
+``art_groove.png``, also drawn by ``make_target.py``); ``--scale 2`` runs both grids twice as fine
+(80 steps of 5 ms, the shear still sampled 1/32 m off the surface).
 
 Writes ``overlay.png`` (target red, fitted silhouette green, yellow where they agree, the start
 silhouette's outline blue), ``tau_c_map.png`` (the fitted map, log scale, dark = soft),
@@ -41,6 +46,14 @@ def camera() -> Camera:
     return Camera.orthographic(None, make_target.LO, make_target.HI, make_target.PIXELS)
 
 
+def free_map(start, bounds: str):
+    """The free map's spec: its start, and a range ``"LO:HI"`` (Pa) when one is given."""
+    if not bounds:
+        return start
+    lo, hi = (float(v) for v in bounds.split(":"))
+    return {"start": start, "bounds": (lo, hi)}
+
+
 def main():
     args = C.arguments(
         "art_direct",
@@ -51,20 +64,26 @@ def main():
         smoothness=(0.0, "weight of the map's smoothness regulariser"),
         width=(0.5, "half-width of the silhouette's soft edge, in body cells (loss and soft IoU)"),
         target=(os.path.join(HERE, "target_silhouette.png"), "the target PNG (dark = solid)"),
+        scale=(1, "both grids' resolution times this (the same box, time step and l in metres)"),
+        bounds=("0.01:1000", "the map's range LO:HI (Pa) of its log transform; empty: unbounded log"),
     )
     clock = C.Clock()
-    scene = scenes.parse(scenes.flume(steps=40, k=0.06, tau_c=args.start), **{"erosion.smooth": args.smooth})
+    raw = scenes.flume(
+        steps=40 * args.scale, k=0.06, tau_c=args.start, dt=0.01 / args.scale, scale=args.scale
+    )
+    scene = scenes.parse(raw, **{"erosion.smooth": args.smooth})
     bodies = scene.state.bodies
-    lo = np.asarray(bodies.world_points()[0]).reshape(-1, 2).min(0)
-    hi = np.asarray(bodies.world_points()[0]).reshape(-1, 2).max(0)
-    assert np.allclose(lo, make_target.LO) and np.allclose(hi, make_target.HI), (lo, hi)
+    if args.scale == 1:  # the camera spans the 1x body grid's box of cell centres
+        lo = np.asarray(bodies.world_points()[0]).reshape(-1, 2).min(0)
+        hi = np.asarray(bodies.world_points()[0]).reshape(-1, 2).max(0)
+        assert np.allclose(lo, make_target.LO) and np.allclose(hi, make_target.HI), (lo, hi)
     cam = camera()
     target = Target.from_file(args.target, 0.4, bodies, 0, cam)
     shape = tuple(np.asarray(bodies.phi[0]).shape)
     regs = [Regulariser("erosion.tau_c_map", smoothness=args.smoothness)] if args.smoothness else []
     problem = Problem(
         scene,
-        {"erosion.tau_c_map": np.full(shape, args.start)},
+        {"erosion.tau_c_map": free_map(np.full(shape, args.start), args.bounds)},
         [target],
         regularisers=regs,
         width=args.width,
