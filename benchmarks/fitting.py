@@ -27,7 +27,10 @@ Cases:
   example's constants: from every sign combination of a factor-3 start and a factor-10 start of
   each constant alone, ``share_recovered`` is the share of fits that end converged within the
   law's tolerance (1%, 2%, 2%); target 1.0. ``iterations`` and ``wall_s`` are per fit (medians,
-  and the largest), ``failures`` lists the fits that did not recover. ``--laws`` picks laws.
+  and the largest), ``failures`` lists the fits that did not recover. ``--laws`` picks laws,
+  ``--far-truths`` and ``--far-first`` the truths. The tank's bed is seen at 1.5 s, or for
+  coarse sand earlier, while it still grows (``fitting.scenes.tank_target_time``: 0.3 s at
+  2.5e-4 m).
 * ``coverage``: erosion k and tau_c of the flume at k = 0.03, tau_c = 1.0 from ``--seeds`` (20)
   targets with 0.2 body cells of Gaussian noise, each fit started at 2x k and 0.5x tau_c with
   the default screening of starts (``converged_share``: the share that says converged): ``coverage`` is the share of seeds whose 95%
@@ -210,7 +213,8 @@ def _far_problem(law: str, truth: dict, start: dict):
             parts.append(Problem(scene, start, [_synthetic(scene, truth, 0.4)]))
         return Joint(parts)
     scene = _cached_scene("tank")
-    return Problem(scene, start, [_synthetic(scene, truth, 1.5)])
+    when = scenes.tank_target_time(truth["sediment.radius"])  # while the bed still grows
+    return Problem(scene, start, [_synthetic(scene, truth, when)])
 
 
 @functools.cache
@@ -238,13 +242,13 @@ def _far_starts(truth: dict) -> list[dict]:
     return out
 
 
-def far_start(law: str, max_steps: int, max_truths: int = 3) -> dict:
+def far_start(law: str, max_steps: int, max_truths: int = 3, first: int = 0) -> dict:
     """Recovery from far starts at three truths (see the module docstring)."""
     _x64()
     from fitting import solve
 
     truths, tol = FAR_LAWS[law]
-    truths = truths[:max_truths]
+    truths = truths[first:max_truths]
     names = {
         "erosion": ("erosion.k", "erosion.tau_c"),
         "arrhenius": ("acid.A", "acid.B"),
@@ -661,6 +665,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=None, help="checkpoint interval of long_rollout_memory")
     ap.add_argument("--laws", default="erosion,arrhenius,settling", help="laws of far_start")
     ap.add_argument("--far-truths", type=int, default=3, help="truths per law of far_start (the first N)")
+    ap.add_argument("--far-first", type=int, default=0, help="far_start skips this many of those truths")
     ap.add_argument("--seeds", type=int, default=20, help="noise seeds of coverage")
     ap.add_argument("--fit3d-steps", type=int, default=200, help="steps of fit_3d's rollout")
     ap.add_argument("--fit3d-n", type=int, default=48, help="fluid cells per axis of fit_3d")
@@ -700,7 +705,7 @@ def main(argv=None) -> int:
                 elif case == "gradient_cost":
                     row.update(gradient_cost(args.grad_steps, repeats))
                 elif case == "far_start":
-                    row.update(far_start(steps, args.max_steps, args.far_truths))
+                    row.update(far_start(steps, args.max_steps, args.far_truths, args.far_first))
                 elif case == "coverage":
                     row.update(coverage(args.seeds, args.max_steps))
                 elif case == "mesh_target":

@@ -8,6 +8,7 @@ constant to be fitted moving the surface by one to a few body cells.
 from __future__ import annotations
 
 import copy
+import math
 
 from jaxerode import scene as sc
 
@@ -143,6 +144,16 @@ def tank(steps: int = 30, radius: float = 1.0e-4, hindered: str = "paper") -> di
             }
         ],
     }
+
+
+def tank_target_time(radius: float, steps: int = 30, dt: float = 0.05) -> float:
+    """When to look at the bed of ``tank`` for sand of ``radius`` (m): once the sand has fallen
+    0.06 m (half its cloud's height) at its Stokes speed ``(2/9) r^2 (rho_s - rho_f) g / mu``,
+    rounded up to a step ``dt`` (s), at most the scene's end ``steps * dt``. Later, every grain
+    of a coarse sand has landed and the bed no longer depends on the radius (at 2.5e-4 m the
+    speed is 0.22 m/s: all of it is down within about 0.5 s)."""
+    speed = 2.0 / 9.0 * radius**2 * (2650.0 - 1000.0) * 9.81 / 1e-3
+    return min(steps * dt, round(dt * math.ceil(0.06 / speed / dt - 1e-9), 9))
 
 
 def parse(scene: dict, **edits) -> sc.Scene:

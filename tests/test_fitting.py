@@ -230,6 +230,7 @@ def _block_camera(pixels=(36, 48)):
     return Camera.orthographic(None, (0.28, 0.01), (0.52, 0.19), pixels)
 
 
+@pytest.mark.slow
 def test_art_direction_reaches_the_target_silhouette():
     """Fit the critical shear-stress map (one value per body cell, L-BFGS, reverse mode) so that the
     block's silhouette matches a target made with a map that protects its top-left: the silhouette

@@ -86,7 +86,8 @@ def _problem(law, truth, start):
     if law == "erosion":
         return Problem(_flume(), start, [_target(_flume(), truth)])
     if law == "settling":
-        return Problem(_scene("tank"), start, [_target(_scene("tank"), truth, 1.5)])
+        when = scenes.tank_target_time(truth["sediment.radius"])  # while the bed still grows
+        return Problem(_scene("tank"), start, [_target(_scene("tank"), truth, when)])
     # Arrhenius A and B from the same slab corroded at two temperatures
     return Joint(
         [Problem(_scene(f"bath{t}"), start, [_target(_scene(f"bath{t}"), truth, 0.4)]) for t in (300, 360)]
