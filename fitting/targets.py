@@ -162,6 +162,28 @@ class Camera:
         u, v = self._pixel_coordinates()
         return np.stack([u, v], -1)
 
+    def project(self, points) -> np.ndarray:
+        """Fractional ``(row, col)`` of world ``points`` ``(..., ndim)`` (length) in the image,
+        pixel centres at whole numbers, row 0 at the top; NaN behind a perspective camera."""
+        points = np.asarray(points, np.float64)
+        rows, cols = self.pixels
+        if self.kind == "orthographic":
+            h, v = self.image_axes()
+            col = (points[..., h] - self.lo[0]) / (self.hi[0] - self.lo[0]) * cols - 0.5
+            row = (self.hi[1] - points[..., v]) / (self.hi[1] - self.lo[1]) * rows - 0.5
+            return np.stack([row, col], -1)
+        p = np.asarray(self.position)
+        forward = _unit(np.subtract(self.look_at, p))
+        right = _unit(np.cross(forward, self.up))
+        up = np.cross(right, forward)
+        half = math.tan(math.radians(self.fov_deg) / 2)
+        d = points - p
+        depth = d @ forward
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(depth > 0, (d @ right) / depth, np.nan) / (half * cols / rows)
+            y = np.where(depth > 0, (d @ up) / depth, np.nan) / half
+        return np.stack([(1.0 - y) * rows / 2 - 0.5, (x + 1.0) * cols / 2 - 0.5], -1)
+
     def rays(self):
         """Per-pixel rays of a 3D camera, ``origin + t * direction`` for ``t_near <= t <= t_far``.
 
@@ -407,6 +429,33 @@ def occupancy_to_sdf(inside, spacing) -> np.ndarray:
     d_in = scipy.ndimage.distance_transform_edt(inside, sampling=h)
     half = 0.5 * float(h.min())
     return np.where(inside, -(d_in - half), d_out - half)
+
+
+def visual_hull(targets, bodies: Bodies, slot: int) -> np.ndarray:
+    """The signed distance (LOCAL length units) on body ``slot``'s grid of the silhouettes'
+    visual hull: the cells whose centres every silhouette target's camera sees as solid (nearest
+    pixel; a centre outside an image counts as empty).
+
+    The largest shape whose silhouettes are the targets'. Each cell of it is compared with the
+    simulation directly, so a fit to it moves every cell at once, where a silhouette's gradient
+    reaches first the cells nearest its camera. Within about half a pixel of the true hull.
+    """
+    slot = _check_slot(bodies, slot, "visual_hull")
+    targets = [t for t in targets if t.kind == "silhouette"]
+    if not targets:
+        raise ValueError("visual_hull needs at least one silhouette target")
+    world = np.asarray(bodies.world_points()[slot], np.float64)
+    inside = np.ones(world.shape[:-1], bool)
+    for t in targets:
+        rc = np.rint(t.camera.project(world))
+        rows, cols = t.camera.pixels
+        ok = np.all(np.isfinite(rc), -1)
+        r = np.where(ok, rc[..., 0], -1).astype(int)
+        c = np.where(ok, rc[..., 1], -1).astype(int)
+        seen = ok & (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+        mask = np.asarray(t.data) > 0.5
+        inside &= seen & mask[np.clip(r, 0, rows - 1), np.clip(c, 0, cols - 1)]
+    return occupancy_to_sdf(inside, np.asarray(bodies.spacing[slot]))
 
 
 def frame_bodies(path) -> list[str]:

@@ -4,6 +4,7 @@ targets shipped with the tests (``tests/data/art_*.png``, drawn by
 ``examples/fitting/make_target.py``), at the example's resolution and at twice it."""
 
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -61,3 +62,23 @@ def test_art_direction_at_twice_the_resolution():
     """The shipped target with both grids twice as fine (fluid 64x32, body 48x40 cells, 80 steps
     of 5 ms; the shear sampled 1/32 m off the surface as at 1x)."""
     _check(*_art_fit(SHIPPED, scale=2))
+
+
+@pytest.mark.slow
+def test_art_direction_in_3d_from_two_cameras():
+    """``examples/fitting/art_direct3d.py``: a 3D map (11,520 values) fitted to a block's
+    silhouettes from the side and from upstream at once, with their visual hull: each camera's
+    IoU from 0.8 or less to 0.95 or more in 60 L-BFGS steps, the map within its range."""
+    sys.path.insert(0, os.path.join(ROOT, "examples", "fitting"))
+    try:
+        import art_direct3d
+    finally:
+        sys.path.pop(0)
+    problem, _ = art_direct3d.build(log=lambda text: None)
+    start = problem.iou(problem.theta0())[:2]
+    result = solve.fit(problem, "lbfgs", mode="bwd", max_steps=60)
+    tau = np.asarray(result.values["erosion.tau_c_map"])
+    lo, hi = art_direct3d.BOUNDS
+    assert max(start) <= 0.8, start
+    assert min(result.iou[:2]) >= 0.95, (start, result.iou, result.reason)
+    assert lo <= tau.min() and tau.max() <= hi and np.all(np.isfinite(tau))

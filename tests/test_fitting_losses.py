@@ -176,6 +176,48 @@ def test_camera_conventions():
         T.Camera.orthographic(3, (0, 0), (1, 1), (2, 2))
 
 
+def test_camera_projects_points_onto_their_pixels():
+    """``Camera.project`` inverts ``rays``: a point along a pixel's ray lands on that pixel's
+    (row, col), for orthographic cameras along each axis, in 2D and through a pinhole."""
+    rows, cols = np.meshgrid(np.arange(3), np.arange(4), indexing="ij")
+    want = np.stack([rows, cols], -1).astype(float)
+    for axis in (0, 1, 2):
+        cam = T.Camera.orthographic(axis, (-1.0, 0.5), (2.0, 1.5), (3, 4))
+        o, d, _, _ = cam.rays()
+        np.testing.assert_allclose(cam.project(o + 0.7 * d), want, atol=1e-12)
+    cam2 = T.Camera.orthographic(None, (-1.0, 0.5), (2.0, 1.5), (3, 4))
+    np.testing.assert_allclose(cam2.project(cam2.pixel_points()), want, atol=1e-12)
+    p = T.Camera.perspective((0.3, 0.2, 5), (0, 0, 0), 50.0, (3, 4), up=(0.1, 1.0, 0.0))
+    o, d, _, _ = p.rays()
+    np.testing.assert_allclose(p.project(o + 2.5 * d), want, atol=1e-9)
+    assert np.all(np.isnan(p.project(np.array([0.3, 0.2, 6.0]))))  # behind the pinhole
+
+
+def test_visual_hull_of_two_views_of_a_box():
+    """A box seen from the front and the side: the hull of the two silhouettes is the box
+    (within the half-cell staircase of an occupancy's distance); a cell outside either view
+    is outside the hull."""
+    shape, h = (16, 12, 14), 0.1
+    x = _local_centres(shape, h, (0.0, 0.0, 0.0))
+    lo, hi = np.array([0.3, 0.2, 0.4]), np.array([1.2, 0.9, 1.0])
+    box = np.all((x > lo) & (x < hi), -1)
+    bodies, slot = _body(np.where(box, -1.0, 1.0), h, (0.0, 0.0, 0.0))
+    targets = []
+    for axis in (0, 2):
+        cam = T.Camera.orthographic(axis, (0.0, 0.0), (1.6, 1.6), (64, 64))
+        o = cam.rays()[0]
+        hv = [a for a in range(3) if a != axis]
+        solid = np.all((o[..., hv] > lo[hv]) & (o[..., hv] < hi[hv]), -1)
+        targets.append(T.Target(0.0, slot, "silhouette", solid.astype(float), cam))
+    sdf = T.visual_hull(targets, bodies, slot)
+    np.testing.assert_array_equal(sdf < 0, box)
+    exact = np.max(np.maximum(lo - x, x - hi), -1)  # the box's distance off its faces (inside)
+    inside = box & (exact < -h)
+    np.testing.assert_allclose(sdf[inside], exact[inside], atol=0.5 * h + 1e-12)
+    with pytest.raises(ValueError, match="at least one silhouette"):
+        T.visual_hull([], bodies, slot)
+
+
 # ---------------------------------------------------------------------------------------------
 # Silhouettes.
 

@@ -10,9 +10,12 @@ along -z: x and y) and from upstream (looking along -x: y and z), made with a ma
 (0.5 Pa) along the top edge on the block's -z side (a step that only the upstream camera sees)
 and across the upstream top (a notch that only the side camera sees), and hard (30 Pa) elsewhere. The map
 (11,520 values, log transform bounded to 0.01..1000 Pa) starts uniform at 6 Pa and is fitted by
-L-BFGS in reverse mode to both silhouettes together.
+L-BFGS in reverse mode to both silhouettes together and, by default (``--hull 1``), to their
+visual hull (``fitting.targets.visual_hull``: the body cells that both cameras see as solid, as a
+level-set target). A silhouette's gradient reaches first the cells nearest its camera, so a notch
+through the block is carved a layer at a time; the hull compares every cell at once.
 
-    python examples/fitting/art_direct3d.py [--out out/fitting/art_direct3d] [--max-steps 60] [--n 32]
+    python examples/fitting/art_direct3d.py [--out out/fitting/art_direct3d] [--max-steps 60] [--n 32] [--hull 1]
 
 Prints the IoU of each camera's thresholded silhouette at the start and the end; writes
 ``overlay_side.png`` and ``overlay_front.png`` (target red, fit green, yellow where they agree,
@@ -28,7 +31,7 @@ import numpy as np
 
 from fitting import losses, scenes, solve
 from fitting.problem import Problem, simulate_at
-from fitting.targets import Camera, Target
+from fitting.targets import Camera, Target, visual_hull
 
 BOUNDS = (0.01, 1000.0)
 
@@ -42,16 +45,11 @@ def cameras(bodies, pixels: int):
     return {"side": side, "front": front}
 
 
-def main():
-    args = C.arguments(
-        "art_direct3d",
-        __doc__,
-        max_steps=(60, "most L-BFGS steps"),
-        n=(32, "fluid cells per axis of the 1 m cube"),
-        pixels=(36, "pixels across the body grid's 0.375 m"),
-    )
-    clock = C.Clock()
-    raw = scenes.flume3d(steps=40, n=args.n, dt=0.01)
+def build(n: int = 32, pixels: int = 36, hull: bool = True, log=print):
+    """The fit: ``(problem, silhouette targets)``. The scene at ``n``^3 fluid cells, the targets
+    simulated with the known map and seen by ``cameras``, the map free (uniform 6 Pa start, 0.01..1000
+    Pa) and, with ``hull``, the silhouettes' visual hull a level-set target after them."""
+    raw = scenes.flume3d(steps=40, n=n, dt=0.01)
     raw["erosion"] = {"distance_m": 1 / 32, "smooth": 0.5}
     raw["bodies"][0]["erosion"].update(k=0.06, tau_c=6.0)
     scene = scenes.parse(raw)
@@ -60,17 +58,39 @@ def main():
     # soft where each camera alone sees it: a step along the whole top edge on the -z side (seen
     # from upstream) and a notch through the whole width at the upstream top (seen from the side)
     soft = ((x[..., 1] > 0.0) & (x[..., 2] < 0.0)) | ((x[..., 0] < -0.03) & (x[..., 1] > -0.03))
-    wanted = np.where(soft, 0.5, 30.0)
-    truth = simulate_at(scene, {"erosion.tau_c_map": wanted}, 0.4)
+    truth = simulate_at(scene, {"erosion.tau_c_map": np.where(soft, 0.5, 30.0)}, 0.4)
     h = float(np.min(np.asarray(bodies.spacing[0])))
     targets = []
-    for name, cam in cameras(bodies, args.pixels).items():
+    for name, cam in cameras(bodies, pixels).items():
         mask = np.asarray(losses.silhouette(truth, 0, cam, h)) > 0.5
         targets.append(Target(0.4, 0, "silhouette", mask.astype(float), cam))
-        print(f"target {name}: {cam.pixels} pixels, {int(mask.sum())} solid ({clock():.1f} s)", flush=True)
+        log(f"target {name}: {cam.pixels} pixels, {int(mask.sum())} solid")
     shape = tuple(np.asarray(bodies.phi[0]).shape)
     free = {"erosion.tau_c_map": {"start": np.full(shape, 6.0), "bounds": BOUNDS}}
-    problem = Problem(scene, free, targets, width=0.5)
+    fitted = list(targets)
+    if hull:
+        fitted.append(Target(0.4, 0, "sdf", visual_hull(targets, bodies, 0)))
+        log(f"visual hull: {int((fitted[-1].data < 0).sum())} solid body cells")
+    return Problem(scene, free, fitted, width=0.5), targets
+
+
+def main():
+    args = C.arguments(
+        "art_direct3d",
+        __doc__,
+        max_steps=(60, "most L-BFGS steps"),
+        n=(32, "fluid cells per axis of the 1 m cube"),
+        pixels=(36, "pixels across the body grid's 0.375 m"),
+        hull=(
+            1,
+            "1: fit the silhouettes' visual hull as well (a level-set target); 0: the silhouettes alone",
+        ),
+    )
+    clock = C.Clock()
+    problem, targets = build(
+        args.n, args.pixels, bool(args.hull), log=lambda t: print(f"{t} ({clock():.1f} s)", flush=True)
+    )
+    h = float(np.min(np.asarray(problem.scene.state.bodies.spacing[0])))
     start = problem.iou(problem.theta0())
     print(f"IoU at the start: side {start[0]:.3f}, front {start[1]:.3f} ({clock():.1f} s)", flush=True)
     result = solve.fit(problem, "lbfgs", mode="bwd", max_steps=args.max_steps, callback=C.progress)
@@ -80,7 +100,7 @@ def main():
     world = 0.5 * h
     fit_bodies = problem.jitted_simulate(jnp.asarray(result.theta))[-1]
     start_bodies = problem.jitted_simulate(jnp.asarray(problem.theta0()))[-1]
-    for t, name in zip(targets, ("side", "front")):
+    for t, name in zip(targets, ("side", "front")):  # the silhouettes, not the hull
         fit = np.asarray(losses.silhouette(fit_bodies, 0, t.camera, world)) > 0.5
         st = np.asarray(losses.silhouette(start_bodies, 0, t.camera, world)) > 0.5
         C.overlay(os.path.join(args.out, f"overlay_{name}.png"), t.data, fit, st)
@@ -90,8 +110,9 @@ def main():
         result,
         None,
         {
-            "iou_start": start,
-            "iou_end": list(end),
+            "iou_start": start[:2],
+            "iou_end": list(end)[:2],
+            "hull": bool(args.hull),
             "tau_c_map_range": [float(tau.min()), float(tau.max())],
             "fluid_cells": args.n,
             "total_wall_s": clock(),
