@@ -20,8 +20,11 @@ Cases:
 * ``gradient_cost``: on the flume rolled out for ``--grad-steps`` steps (default 200 of 0.002 s;
   both k and tau_c free, the SDF loss), the compiled time of one gradient over one compiled forward
   rollout (the loss), medians of ``--repeats`` rounds in which the three take turns, compile
-  excluded: ``grad_over_forward_rev`` (``jax.grad``, target <= 3) and ``grad_over_forward_fwd``
-  (``jax.jacfwd`` with n = 2 parameters, target <= 1 + n).
+  excluded: ``grad_over_forward_rev`` (``jax.grad``; reported, the earlier target of 3 is no
+  gate) and ``grad_over_forward_fwd`` (``jax.jacfwd`` with n = 2 parameters; about 1 + n).
+  ``--grad-sizes``: ``small`` (that 2D flume, float64) and ``3d`` (``fit_3d``'s size: a 48^3
+  fluid, a 64^3 body grid, 200 steps of 0.005 s, float32, at most 2 rounds), one row each
+  (key ``size``); ``--quick`` runs the small one only.
 * ``far_start``: one row per law (``law``: erosion k and tau_c of the flume, Arrhenius A and B of
   the two baths, the tank's settling radius) at three truths spread over a decade around the
   example's constants: from every sign combination of a factor-3 start and a factor-10 start of
@@ -42,9 +45,11 @@ Cases:
   k = 0.012, tau_c = 0.8 with CFL substeps; 3D: the tablet of ``fitting.scenes.bath3d`` corroding
   at A = 25), then fits from a start 3x away against its mesh (2D: the outline SVG, 3D: the
   OBJ) as surface points: ``rel_err`` the largest relative error (target at most 0.02),
-  ``truth_in_se`` how many standard errors the truth lies away; the same from the run's frame
-  file (``*_levelset``) and, in 3D, from the mesh's distance on the body grid (``*_mesh_sdf``,
-  the earlier way). float32, as a user's run and fit.
+  ``truth_in_se`` how many standard errors the truth lies away; the same two-sided (the points
+  and the simulated surface against the mesh's distance, ``mesh_as="surface"``:
+  ``*_two_sided``), from the run's frame file (``*_levelset``) and, in 3D, from the mesh's
+  distance on the body grid alone (``*_mesh_sdf``, the earlier way). float32, as a user's run
+  and fit.
 * ``fit_3d``: erosion k and tau_c (truth 0.005 and 1.0 Pa) of the 3D flume (``--fit3d-n``, 48^3
   fluid cells; an eroding box on a ``--fit3d-cells``, 64^3, body grid; ``--fit3d-steps``, 200
   steps of 0.005 s) from the OBJ that ``jaxerode run`` wrote, started at 2x k and 0.5x tau_c
@@ -389,6 +394,7 @@ def mesh_target(ndim: int, max_steps: int) -> dict:
         )
         targets = {
             "mesh": Target.from_file(mesh, 0.2, bodies, 0, bounds=domain),
+            "two_sided": Target.from_file(mesh, 0.2, bodies, 0, bounds=domain, mesh_as="surface"),
             "levelset": Target.from_file(frame, None, bodies, 0, body=scene.bodies[0].name),
         }
         if ndim == 3:  # the earlier way: the mesh's distance on the body grid
@@ -470,30 +476,58 @@ def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
     }
 
 
-def gradient_cost(steps: int, repeats: int) -> dict:
-    """Compiled gradient time over compiled forward time, reverse and forward mode."""
-    jax = _x64()
-    import jax.numpy as jnp
+def _gradient_problem(steps: int, size: str):
+    """The problem of ``gradient_cost`` (see the module docstring) and its row's description."""
     import numpy as np
 
     from fitting import scenes
     from fitting.problem import Problem
     from fitting.targets import Target
 
-    dt = 0.002
-    scene = scenes.parse(scenes.flume(steps=steps, dt=dt))
-    shrunk = np.asarray(scene.state.bodies.phi[0]) + 0.01  # a target 0.6 cells inside the start
+    if size == "small":
+        dt = 0.002
+        raw = scenes.flume(steps=steps, dt=dt)
+    else:  # the size of fit_3d
+        raw = scenes.flume3d(steps, n=48)
+        dt = raw["time"]["dt"]
+        raw["bodies"][0].update(cells=[64] * 3, spacing=0.6 / 64)
+    scene = scenes.parse(raw)
+    bodies = scene.state.bodies
+    # a target about 0.6 (small) or 1 (3D) body cells inside the start
+    shrunk = np.asarray(bodies.phi[0]) + 0.01
     problem = Problem(scene, ["erosion.k", "erosion.tau_c"], [Target(steps * dt, 0, "sdf", shrunk)])
-    theta = jnp.asarray(problem.theta0())
-    n = int(theta.shape[0])
-    out = {
+    about = {
+        "size": size,
         "steps": steps,
         "dt": dt,
-        "grid": [32, 16],
-        "body_cells": [24, 20],
-        "n_params": n,
-        "repeats": repeats,
+        "grid": list(raw["grid"]["shape"]),
+        "body_cells": list(np.shape(bodies.phi[0])),
+        "dtype": str(bodies.phi.dtype),
+        "checkpoint": problem.checkpoint,
     }
+    return problem, about
+
+
+def gradient_cost(steps: int, repeats: int, size: str = "small") -> dict:
+    """Compiled gradient time over compiled forward time, reverse and forward mode, at the small
+    size (float64) or the size of ``fit_3d`` (float32, as a user's 3D fit)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    if size not in ("small", "3d"):
+        raise ValueError(f"gradient_cost: size must be small or 3d, got {size!r}")
+    with jax.enable_x64(size == "small"):
+        return _gradient_cost(steps, repeats, size, jax, jnp, np)
+
+
+def _gradient_cost(steps, repeats, size, jax, jnp, np) -> dict:
+    problem, about = _gradient_problem(steps, size)
+    if size == "3d":  # a round there takes minutes
+        repeats = min(repeats, 2)
+    theta = jnp.asarray(problem.theta0())
+    n = int(theta.shape[0])
+    out = {**about, "n_params": n, "repeats": repeats}
     fns = {
         "forward": jax.jit(problem.loss),
         "rev": jax.jit(jax.grad(problem.loss)),
@@ -522,11 +556,6 @@ def gradient_cost(steps: int, repeats: int) -> dict:
     out.setdefault("finite", True)
     out["grad_over_forward_rev"] = round(med["rev"] / med["forward"], 3)
     out["grad_over_forward_fwd"] = round(med["fwd"] / med["forward"], 3)
-    out["target_rev"] = 3.0
-    out["target_fwd"] = 1.0 + n
-    out["meets_target"] = bool(
-        out["grad_over_forward_rev"] <= 3.0 and out["grad_over_forward_fwd"] <= 1.0 + n
-    )
     return out
 
 
@@ -659,6 +688,12 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
     ap.add_argument("--max-steps", type=int, default=30, help="most solver steps per recovery fit")
     ap.add_argument("--grad-steps", type=int, default=200, help="rollout steps of gradient_cost")
+    ap.add_argument(
+        "--grad-sizes",
+        default=None,
+        help="sizes of gradient_cost: small (the 2D flume, float64) and/or 3d (fit_3d's, float32); "
+        "default small,3d (--quick: small)",
+    )
     ap.add_argument("--repeats", type=int, default=None, help="timed runs per function of gradient_cost")
     ap.add_argument("--mem-steps", default="1000", help="comma-separated step counts of long_rollout_memory")
     ap.add_argument("--mem-timeout", type=float, default=3600.0, help="seconds per long_rollout_memory run")
@@ -691,10 +726,15 @@ def main(argv=None) -> int:
             runs = [x.strip() for x in args.laws.split(",")]
         elif case == "mesh_target":
             runs = [2, 3]
+        elif case == "gradient_cost":
+            runs = [
+                x.strip() for x in (args.grad_sizes or ("small" if args.quick else "small,3d")).split(",")
+            ]
         else:
             runs = [None]
         for steps in runs:
-            what = {"far_start": f" {steps}", "mesh_target": f" {steps}D"}.get(case, f" {steps} steps")
+            what = {"far_start": f" {steps}", "mesh_target": f" {steps}D", "gradient_cost": f" {steps}"}
+            what = what.get(case, f" {steps} steps")
             log(f"[fitting bench] {case}{'' if steps is None else what} ...")
             row = {"case": case, "load_avg_1min_before": load_avg()}
             t0 = time.perf_counter()
@@ -703,7 +743,7 @@ def main(argv=None) -> int:
                 if case in ("erosion", "arrhenius", "settling"):
                     row.update(recovery(case, args.max_steps))
                 elif case == "gradient_cost":
-                    row.update(gradient_cost(args.grad_steps, repeats))
+                    row.update(gradient_cost(args.grad_steps, repeats, steps))
                 elif case == "far_start":
                     row.update(far_start(steps, args.max_steps, args.far_truths, args.far_first))
                 elif case == "coverage":

@@ -8,8 +8,9 @@ registered through the ``jaxerode.commands`` entry point, so the core never impo
                  [--max-steps N] [--intervals] [--quiet]
     jaxerode fit SCENE --list-free
 
-A target is a mesh (.obj, .stl, .ply, .glb, .off; compared at its vertices), an outline SVG of
-``jaxerode run`` (2D, ``contours/frame_NNNN.svg``; at its points), a signed-distance or occupancy array (.npy,
+A target is a mesh (.obj, .stl, .ply, .glb, .off; compared at its vertices, and with ``--residual
+surface`` also the simulated surface against the mesh's distance), an outline SVG of
+``jaxerode run`` (2D, ``contours/frame_NNNN.svg``; at its points, the same), a signed-distance or occupancy array (.npy,
 .npz) on the body grid, a frame file of ``jaxerode run`` (``out/frames/frame_00020.npz:block``, the
 body's level set at the frame's own time), or a silhouette (.png) seen by ``--camera``: ``ortho``
 (2D scenes: the plane itself), ``ortho:AXIS`` (3D: along x, y or z over the body's box), or
@@ -61,7 +62,13 @@ def register(sub) -> None:
     f.add_argument("--body", metavar="NAME", help="the body the targets show (default: the first)")
     f.add_argument("--camera", default=None, metavar="SPEC", help="camera of PNG targets")
     f.add_argument("--pixels", default=None, metavar="ROWS,COLS", help="camera pixels (default: the PNG's)")
-    f.add_argument("--residual", default="sdf", choices=("sdf", "occupancy", "surface"))
+    f.add_argument(
+        "--residual",
+        default="sdf",
+        choices=("sdf", "occupancy", "surface"),
+        help="how shapes are compared (default sdf); surface: two-sided, and mesh or outline targets "
+        "also compare the simulated surface against their distance",
+    )
     f.add_argument(
         "--solver",
         default="levenberg_marquardt",
@@ -233,7 +240,11 @@ def run(args) -> int:
             body = body or info.name  # a frame file of jaxerode run: the fitted body's level set
         g = scene.config.grid
         domain = (tuple(g.origin), tuple(o + n * h for o, n, h in zip(g.origin, g.shape, g.spacing)))
-        target = Target.from_file(path, when, bodies, info.slot, camera=camera, body=body, bounds=domain)
+        # --residual surface: mesh and outline targets become two-sided (their distance too)
+        mesh_as = "surface" if args.residual == "surface" else "points"
+        target = Target.from_file(
+            path, when, bodies, info.slot, camera=camera, body=body, bounds=domain, mesh_as=mesh_as
+        )
         targets.append(target)
         say(f"target {path}: body {info.name!r} at t = {target.time:g} s")
     free = [n.strip() for n in args.free.split(",") if n.strip()]

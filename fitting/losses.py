@@ -175,6 +175,11 @@ def silhouette_residual(mask, target):
 # Two-sided surface distance.
 
 
+# Newton steps onto the simulated surface: one leaves corner cells (where phi is no distance)
+# short of it; three halved the mismatch at the truth on a run's eroded flume outline.
+_NEWTON_STEPS = 3
+
+
 def _delta_root(phi, width):
     """Square root of a smoothed delta of ``phi`` (1/sqrt(length)): ``delta = cos^4(pi phi / 2w) /
     (3 w / 4)`` for ``|phi| < w`` integrates to 1 across the surface, and its root ``cos^2`` is C1."""
@@ -182,7 +187,14 @@ def _delta_root(phi, width):
 
 
 def surface_residual(
-    phi_local, bodies: B.Bodies, slot: int, target_points_world, target_sdf, width, point_areas=None
+    phi_local,
+    bodies: B.Bodies,
+    slot: int,
+    target_points_world,
+    target_sdf,
+    width,
+    point_areas=None,
+    dead_zone=0.0,
 ):
     """Two-sided surface mismatch of body ``slot``: one flat vector of length ``P + cells``.
 
@@ -193,9 +205,9 @@ def surface_residual(
       per point, from :func:`target_surface_points` with ``with_areas=True``) when given, so that
       its squared sum is the surface integral over the target; otherwise unweighted.
     * (b) the target's signed distance ``target_sdf`` (same grid, LOCAL units, converted to world
-      by the frame's scale) at every body cell, carried to the cell's closest point on the
-      simulated surface to first order, ``t - phi (grad t . grad phi / |grad phi|)`` (central
-      differences), times ``sqrt(delta(phi) * cell)``: ``delta`` a
+      by the frame's scale) interpolated at each body cell's nearest point on the simulated
+      surface (one Newton step, ``x - phi grad phi / |grad phi|^2``, central differences),
+      times ``sqrt(delta(phi) * cell)``: ``delta`` a
       smoothed delta of the body's world-unit ``phi`` of half-width ``width`` (world length),
       ``cell`` the world cell volume. Its squared sum approximates the integral over the SIMULATED
       surface of the squared distance to the target (exact weights for ``phi`` a signed distance).
@@ -219,14 +231,25 @@ def surface_residual(
     scale, h = bodies.frame.scale[slot], bodies.spacing[slot]
     cell = jnp.prod(h * scale)
     # The band's cells lie up to `width` off the simulated surface, and the target's distance
-    # changes across it; carry it to each cell's closest surface point x - phi n to first order,
-    # t(x - phi n) ~ t - phi (grad t . n), else the band's spread swamps small mismatches.
+    # changes across it: take it at each cell's nearest point of the simulated surface, one
+    # Newton step x - phi grad phi / |grad phi|^2 (exact where phi is linear), interpolated
+    # there, else the band's spread swamps small mismatches.
     d = bodies.ndim
-    grad_t = jnp.stack([jnp.gradient(target_sdf, axis=k) / h[k] for k in range(d)], -1)
-    grad_p = jnp.stack([jnp.gradient(phi_local, axis=k) / h[k] for k in range(d)], -1)
-    normal = grad_p / jnp.sqrt(jnp.sum(grad_p * grad_p, -1, keepdims=True) + 1e-30)
-    t_surface = target_sdf - phi_local * jnp.sum(grad_t * normal, -1)
-    b = _delta_root(scale * phi_local, width) * jnp.sqrt(cell) * (scale * t_surface)
+    frame = jax.tree.map(lambda a: a[slot], bodies.frame)
+    grads = [jnp.gradient(phi_local, axis=k) / h[k] for k in range(d)]
+
+    def at(field, local):  # multilinear, LOCAL units
+        return B.sample(_one_body(bodies, slot, field), frame.to_world(local), "phi")[0] / scale
+
+    local = _one_body(bodies, slot).local_points()[0]
+    value, grad_p = phi_local, jnp.stack(grads, -1)
+    for _ in range(_NEWTON_STEPS):
+        local = local - value[..., None] * grad_p / (jnp.sum(grad_p * grad_p, -1, keepdims=True) + 1e-30)
+        value, grad_p = at(phi_local, local), jnp.stack([at(g, local) for g in grads], -1)
+    t_surface = B.sample(_one_body(bodies, slot, target_sdf), frame.to_world(local), "phi")[0]
+    if dead_zone:
+        t_surface = t_surface - dead_zone * jnp.tanh(t_surface / dead_zone)
+    b = _delta_root(scale * phi_local, width) * jnp.sqrt(cell) * t_surface
     return jnp.concatenate([a.ravel(), b.ravel()])
 
 

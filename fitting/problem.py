@@ -112,7 +112,8 @@ class Problem(_Objective):
         residual: how a shape target is compared: ``"sdf"`` (narrow-band signed-distance
             difference), ``"occupancy"`` (smoothed occupancy), ``"surface"`` (two-sided surface
             residual). Silhouette targets always use the silhouette residual,
-            and "points" targets (a mesh's vertices) the body's distance at the points.
+            and "points" targets (a mesh's vertices) the body's distance at the points (and,
+            where the target carries the mesh's ``distance``, the two-sided surface residual).
         band: narrow band of the SDF residual, in body cells.
         width: smoothing width of occupancies and silhouettes, in body cells.
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``; unused with ``"none"``).
@@ -200,6 +201,12 @@ class Problem(_Objective):
         self._h = np.min(np.asarray(scene.state.bodies.spacing), axis=1)
         self._scale = np.asarray(scene.state.bodies.frame.scale, float).reshape(-1)
         self._surface_points = {}
+        for t in targets:
+            if t.distance is not None and t.distance.shape != tuple(scene.state.bodies.shape):
+                raise ValueError(
+                    f"target at {t.time:g} s: its distance grid has shape {t.distance.shape}, "
+                    f"the body grid {tuple(scene.state.bodies.shape)}"
+                )
         for i, t in enumerate(targets):
             if residual == "surface" and t.kind == "sdf":
                 self._surface_points[i] = losses.target_surface_points(
@@ -327,6 +334,8 @@ class Problem(_Objective):
             entry = (jnp.asarray(t.data),)
             if t.kind == "points":
                 entry += (jnp.asarray(t.areas),)
+                if t.distance is not None:
+                    entry += (jnp.asarray(t.distance),)
             if i in self._surface_points:
                 points, areas = self._surface_points[i]
                 entry += (jnp.asarray(points), jnp.asarray(areas))
@@ -348,9 +357,18 @@ class Problem(_Objective):
         if t.kind == "silhouette":
             mask = losses.silhouette(bodies, t.slot, t.camera, width, self.samples)
             return scale * losses.silhouette_residual(mask, target)
-        if t.kind == "points":  # in body cells, root-mean-square over the target's surface
+        if t.kind == "points" and t.distance is None:  # in body cells, RMS over the target's surface
             r = losses.points_residual(phi, bodies, t.slot, target, data[1].astype(phi.dtype))
             return scale * r / (h * float(self._scale[t.slot]))
+        if t.kind == "points":  # two-sided: the points, and the simulated surface in the distance
+            areas = data[1].astype(phi.dtype)
+            # The mesh's distance between grid cells is off by a fraction of a cell at its
+            # corners; the points are exact, so the surface half only counts what lies farther
+            # off than half a cell (a piece the target lacks), not sub-cell differences.
+            zone = 0.5 * h * float(self._scale[t.slot])
+            distance = data[2].astype(phi.dtype)
+            r = losses.surface_residual(phi, bodies, t.slot, target, distance, width, areas, zone)
+            return scale * r / (h * float(self._scale[t.slot]) * jnp.sqrt(jnp.sum(areas)))
         if self.residual == "sdf":
             return scale * losses.sdf_residual(phi, target, self.band * h) / h
         if self.residual == "occupancy":
@@ -408,7 +426,7 @@ class Problem(_Objective):
         out = []
         for t, b in zip(self.targets, bodies):
             h = float(self._h[t.slot])
-            if t.kind == "points":  # a surface without an inside to compare
+            if t.kind == "points" and t.distance is None:  # a surface without an inside to compare
                 out.append(float("nan"))
                 continue
             if t.kind == "silhouette":
@@ -422,7 +440,7 @@ class Problem(_Objective):
                     if soft
                     else (phi < 0) * 1.0
                 )
-                target = np.asarray(t.data, float)
+                target = np.asarray(t.data if t.distance is None else t.distance, float)
                 target = (
                     np.asarray(losses.occupancy(jnp.asarray(target), self.width * h))
                     if soft
@@ -524,7 +542,16 @@ class Joint(_Objective):
         if not self.batched:
             return tuple(p.simulate(self._local(p, theta), s) for p, s in zip(self.problems, schedules))
         params = _stack([p.params(self._local(p, theta)) for p in self.problems])
-        stacked = jax.vmap(self.problems[0]._simulate_from)(self._states0, params, _stack(schedules))
+        batch = _stack(schedules)
+        # The steps no problem takes, marked outside the vmap, are skipped, not computed and
+        # discarded: a fit from a far start keeps the room its start's plan needed.
+        unbatched = tuple(jnp.any(s.active, axis=0) for s in batch)
+
+        def simulate(state, params, schedules):
+            schedules = tuple(dataclasses.replace(s, any_active=a) for s, a in zip(schedules, unbatched))
+            return self.problems[0]._simulate_from(state, params, schedules)
+
+        stacked = jax.vmap(simulate)(self._states0, params, batch)
         return tuple(jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(self.problems)))
 
     def jitted_simulate(self, theta):

@@ -506,7 +506,7 @@ def fit(
     solver: str = "levenberg_marquardt",
     mode: str | None = None,
     max_steps: int = 30,
-    rtol: float = 1e-6,
+    rtol: float | None = None,
     atol: float = 1e-9,
     patience: int = 8,
     theta0=None,
@@ -536,7 +536,11 @@ def fit(
         mode: ``"fwd"`` or ``"bwd"`` derivatives (default: forward for least squares, reverse for
             minimisers).
         max_steps: most solver steps per start.
-        rtol, atol: optimistix's relative and absolute tolerances on the parameters and loss.
+        rtol, atol: optimistix's relative and absolute tolerances on the parameters and loss;
+            also, an accepted step that moves every unconstrained parameter by at most
+            ``rtol * max(1, |theta|)`` and the loss by at most ``rtol * loss + atol`` ends the
+            fit as converged. ``rtol`` defaults to 1e-6 in float64 and 1e-4 (about the root of
+            the float's resolution, where a float32 rollout's loss stops falling) in float32.
         patience: stop as unable to improve after this many rejected steps in a row.
         theta0: the unconstrained start (default: the free parameters' start values).
         callback: ``callback(Progress)`` after every step.
@@ -563,6 +567,8 @@ def fit(
     if starts > 1 and not scalars:
         raise ValueError("fit: starts > 1 screens constants, not maps")
     wall0 = time.perf_counter()
+    if rtol is None:
+        rtol = 1e-6 if problem.scene.state.pressure.dtype == jnp.float64 else 1e-4
     theta_start = np.asarray(problem.theta0() if theta0 is None else theta0, float)
     say = log or (lambda text: None)
     say("compiling the rollout (the first evaluation)...")
@@ -690,6 +696,7 @@ def _solve_one(
     reason, converged, it = f"reached max_steps = {max_steps}", False, 0
     best_y, best_loss = y, start_loss
     accepted_before = 0
+    last_y, last_loss = np.asarray(y), start_loss
     say(f"compiling the solver step (the rollout's derivative){'' if run_index == 1 else ' if needed'}...")
     t_first = None
     for it in range(1, max_steps + 1):
@@ -707,7 +714,20 @@ def _solve_one(
         if loss < best_loss:
             best_y, best_loss = y, loss
         replanned = False
-        if accepted and not bool(done):
+        settled = False
+        if accepted:
+            # optimistix scales a parameter's tolerance by |theta|, but theta is dimensionless
+            # with unit scale and 0 at the middle of a range (tau_c = 1 Pa): there the test
+            # asked for |d theta| <= atol, which float32 never reaches, and a fit took steps to
+            # max_steps. Here a change of rtol in theta counts as converged wherever theta is.
+            step_y = np.asarray(y) - last_y
+            scale_y = np.maximum(1.0, np.abs(np.asarray(y)))
+            # (the solver's first step counts as accepted without moving: not a step)
+            moved = bool(np.any(step_y != 0))
+            settled = moved and bool(np.all(np.abs(step_y) <= rtol * scale_y))
+            settled = settled and abs(last_loss - loss) <= rtol * loss + atol
+            last_y, last_loss = np.asarray(y), loss
+        if accepted and not bool(done) and not settled:
             # the substeps a run would take at the new constants (outside differentiation)
             replanned = problem.replan(np.asarray(y))
             args = problem.args
@@ -729,6 +749,10 @@ def _solve_one(
                     replanned,
                 )
             )
+        if settled and not bool(done):
+            converged = True
+            reason = "converged: the change in the parameters and the loss fell below rtol/atol"
+            break
         if bool(done):
             converged = bool(result == optx.RESULTS.successful)
             reason = (

@@ -380,12 +380,8 @@ def outline_shares(points, closed: bool) -> np.ndarray:
     return share
 
 
-def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
-    """The vertices (``(P, 2)``, WORLD length) of the outlines in an SVG that ``jaxerode run``
-    wrote (``contours/frame_NNNN.svg``: paths of ``M``/``L`` points, ``Z`` closing, in world units
-    with y down from the top of the scene's domain ``bounds = ((xmin, ymin), (xmax, ymax))``),
-    and each one's share of the outline's length (half of its two segments'). Raises
-    ``ValueError`` naming the file for one it cannot read or one with no outline."""
+def _svg_outlines(path, bounds) -> list[tuple[np.ndarray, bool]]:
+    """The outlines of an SVG that ``jaxerode run`` wrote, each ``(points (P, 2) world, closed)``."""
     import re
     import xml.etree.ElementTree as ET
 
@@ -395,7 +391,7 @@ def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
     except (ET.ParseError, OSError) as e:
         raise ValueError(f"load_svg: cannot read {path!r}: {e}") from None
     (x0, _), (_, y1) = bounds
-    pts, ars = [], []
+    out = []
     for node in root.iter():
         if not node.tag.endswith("path"):
             continue
@@ -403,12 +399,60 @@ def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
             closed = sub.rstrip().endswith("Z")
             nums = re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", sub)
             xy = np.asarray(nums, float).reshape(-1, 2)
-            c = np.stack([xy[:, 0] + x0, y1 - xy[:, 1]], -1)
-            pts.append(c)
-            ars.append(outline_shares(c, closed))
-    if not pts:
+            out.append((np.stack([xy[:, 0] + x0, y1 - xy[:, 1]], -1), closed))
+    if not out:
         raise ValueError(f"load_svg: {path!r} holds no outline (no <path> with points)")
-    return np.concatenate(pts), np.concatenate(ars)
+    return out
+
+
+def svg_surface_points(path, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices (``(P, 2)``, WORLD length) of the outlines in an SVG that ``jaxerode run``
+    wrote (``contours/frame_NNNN.svg``: paths of ``M``/``L`` points, ``Z`` closing, in world units
+    with y down from the top of the scene's domain ``bounds = ((xmin, ymin), (xmax, ymax))``),
+    and each one's share of the outline's length (half of its two segments'). Raises
+    ``ValueError`` naming the file for one it cannot read or one with no outline."""
+    outlines = _svg_outlines(path, bounds)
+    points = np.concatenate([c for c, _ in outlines])
+    shares = np.concatenate([outline_shares(c, closed) for c, closed in outlines])
+    return points, shares
+
+
+def outline_to_sdf(outlines, bodies: Bodies, slot: int) -> np.ndarray:
+    """Signed distance of 2D outlines (a list of ``(points (P, 2) WORLD, closed)``) at the cell
+    centres of body ``slot``'s grid: numpy float64 ``bodies.shape``, LOCAL length, negative inside.
+
+    The distance is exact (to the nearest segment of any outline); a cell is inside where it lies
+    within an odd number of the closed outlines (even-odd rule, so holes are outside). Raises
+    ``ValueError`` if no outline is closed (an open curve has no inside)."""
+    from skimage.measure import points_in_poly
+
+    slot = _check_slot(bodies, slot, "outline_to_sdf")
+    if bodies.ndim != 2:
+        raise ValueError(f"outline_to_sdf: outlines are 2D, the bodies are {bodies.ndim}D")
+    if not any(closed for _, closed in outlines):
+        raise ValueError("outline_to_sdf: no outline is closed, so none has an inside")
+    frame = body_frame(bodies, slot)
+    r, t = np.asarray(frame.rotation, np.float64), np.asarray(frame.translation, np.float64)
+    s = float(frame.scale)
+    g = body_grid(bodies, slot)
+    axes = [o + (np.arange(n) + 0.5) * h for o, n, h in zip(g.origin, g.shape, g.spacing)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+    dist = np.full(len(x), np.inf)
+    inside = np.zeros(len(x), bool)
+    for points, closed in outlines:
+        local = (np.asarray(points, np.float64) - t) @ r / s
+        ring = np.concatenate([local, local[:1]]) if closed else local
+        a, b = ring[:-1], ring[1:]
+        ab = b - a
+        # cells x segments; chunked so that a fine grid's table stays small
+        for lo in range(0, len(x), 4096):
+            p = x[lo : lo + 4096, None, :]
+            u = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+            d = np.linalg.norm(p - (a + u[..., None] * ab), axis=-1).min(axis=1)
+            dist[lo : lo + 4096] = np.minimum(dist[lo : lo + 4096], d)
+        if closed and len(local) >= 3:
+            inside ^= points_in_poly(x, local)
+    return np.where(inside, -dist, dist).reshape(bodies.shape)
 
 
 def occupancy_to_sdf(inside, spacing) -> np.ndarray:
@@ -583,6 +627,11 @@ class Target:
         camera: the :class:`Camera` of a silhouette; ``None`` for an SDF.
         weight: non-negative factor of this target's residual.
         areas: for ``"points"``, each point's share of the surface (world length^(d-1)).
+        distance: for ``"points"``, optionally the wanted surface's signed distance on the body
+            grid (LOCAL length, negative inside; :func:`sdf_from_mesh`, :func:`outline_to_sdf`):
+            with it the residual is two-sided, the simulated level set at the points and the
+            simulated surface against this distance (``fitting.losses.surface_residual``), so
+            that a piece of the simulated body the target lacks is seen too.
     """
 
     time: float
@@ -592,6 +641,7 @@ class Target:
     camera: Camera | None = None
     weight: float = 1.0
     areas: np.ndarray | None = None
+    distance: np.ndarray | None = None
 
     def __post_init__(self):
         time, weight = float(self.time), float(self.weight)
@@ -627,6 +677,15 @@ class Target:
             ):
                 raise ValueError(f"Target.areas must be {len(data)} finite shares >= 0, not all 0")
             object.__setattr__(self, "areas", areas)
+            if self.distance is not None:
+                distance = np.asarray(self.distance, np.float64)
+                if distance.ndim != data.shape[1] or not np.all(np.isfinite(distance)):
+                    raise ValueError(
+                        f"Target.distance must be a finite {data.shape[1]}D grid, got shape {distance.shape}"
+                    )
+                object.__setattr__(self, "distance", distance)
+        elif self.distance is not None:
+            raise ValueError(f"Target.distance belongs to a 'points' target, not a {self.kind!r} one")
         elif data.ndim not in (2, 3):
             raise ValueError(f"Target.data of an 'sdf' target must be a 2D or 3D grid, got {data.shape}")
         object.__setattr__(self, "time", time)
@@ -650,8 +709,10 @@ class Target:
     ) -> Target:
         """A target from a file, by its extension: a mesh (``.obj .stl .ply .glb .off``, world
         coordinates) -> a ``"points"`` target of its vertices (:func:`mesh_surface_points`;
-        ``mesh_as="sdf"``: :func:`sdf_from_mesh` instead); an outline SVG of ``jaxerode run``
-        (2D; ``bounds`` the scene's domain) -> a ``"points"`` target of its points; an array
+        ``mesh_as="surface"``: with the mesh's distance on the body grid too, a two-sided
+        target; ``mesh_as="sdf"``: :func:`sdf_from_mesh` alone); an outline SVG of ``jaxerode
+        run`` (2D; ``bounds`` the scene's domain) -> a ``"points"`` target of its points
+        (``mesh_as="surface"``: with :func:`outline_to_sdf`); an array
         (``.npy .npz``, or a frame file of ``jaxerode run`` with its body ``body``) ->
         :func:`load_field` with ``field_kind``; a ``.png`` -> :func:`load_silhouette` (needs
         ``camera``). ``time`` in seconds; None takes a frame file's own time and is an error for
@@ -666,26 +727,40 @@ class Target:
                     f"Target.from_file: {path!r}: give the time the target shows (FILE@SECONDS); only a "
                     "frame file of jaxerode run carries its own"
                 )
+        if mesh_as not in ("points", "surface", "sdf"):
+            raise ValueError(
+                f"Target.from_file: mesh_as must be 'points', 'surface' or 'sdf', got {mesh_as!r}"
+            )
         if ext in MESH_EXTENSIONS:
             if mesh_as == "sdf":
                 return Target(time, slot, "sdf", sdf_from_mesh(path, bodies, slot), None, weight)
-            if mesh_as != "points":
-                raise ValueError(f"Target.from_file: mesh_as must be 'points' or 'sdf', got {mesh_as!r}")
             if bodies.ndim != 3:
                 raise ValueError(f"Target.from_file: {path!r}: meshes are 3D, the bodies are {bodies.ndim}D")
-            points, areas = mesh_surface_points(path)
-            return Target(time, slot, "points", points, None, weight, areas)
+            mesh = _load_any_mesh(path)
+            points, areas = mesh_surface_points(mesh)
+            distance = sdf_from_mesh(mesh, bodies, slot) if mesh_as == "surface" else None
+            return Target(time, slot, "points", points, None, weight, areas, distance)
         if ext in SVG_EXTENSIONS:
             if bodies.ndim != 2 or bounds is None:
                 raise ValueError(
                     f"Target.from_file: {path!r}: an outline SVG needs a 2D scene and its domain"
                 )
-            points, areas = svg_surface_points(path, bounds)
             # the outlines of the other bodies are not this one's target
-            inside = _in_box(points, bodies, slot)
-            if not inside.any():
+            outlines = [
+                (c, closed) for c, closed in _svg_outlines(path, bounds) if _in_box(c, bodies, slot).any()
+            ]
+            if not outlines:
                 raise ValueError(f"Target.from_file: {path!r}: no outline lies on body slot {slot}'s grid")
-            return Target(time, slot, "points", points[inside], None, weight, areas[inside])
+            points = np.concatenate([c for c, _ in outlines])
+            areas = np.concatenate([outline_shares(c, closed) for c, closed in outlines])
+            inside = _in_box(points, bodies, slot)
+            distance = None
+            if mesh_as == "surface":
+                try:
+                    distance = outline_to_sdf(outlines, bodies, slot)
+                except ValueError as e:
+                    raise ValueError(f"Target.from_file: {path!r}: {e}") from None
+            return Target(time, slot, "points", points[inside], None, weight, areas[inside], distance)
         if ext in FIELD_EXTENSIONS:
             return Target(time, slot, "sdf", load_field(path, bodies, slot, field_kind, body), None, weight)
         if ext in IMAGE_EXTENSIONS:

@@ -291,6 +291,10 @@ class Schedule(eqx.Module):
     t: Float[Array, " n"]
     start: Bool[Array, " n"]
     active: Bool[Array, " n"]
+    # For a batch of schedules under ``jax.vmap``: whether any member takes the step, left
+    # unbatched, so that the entries no member takes are skipped (a cond on a batched
+    # ``active`` alone becomes a select, which computes every padding step).
+    any_active: Bool[Array, " n"] | None = None
 
     def __len__(self) -> int:
         return int(self.dt.shape[-1])

@@ -755,7 +755,9 @@ def rollout(
             s = advance(s, params)
         else:
             # a padding entry keeps the state as it is (a cond: no step is computed for it)
-            s = jax.lax.cond(entry.active, lambda s: advance(s, params), lambda s: s, entry.enter(s))
+            take = lambda s: jax.lax.cond(entry.active, lambda s: advance(s, params), lambda s: s, s)  # noqa: E731
+            s = entry.enter(s)
+            s = take(s) if entry.any_active is None else jax.lax.cond(entry.any_active, take, lambda s: s, s)
         return s, obs_fn(s)
 
     # A plain scan: for "none", and for zero steps in every mode (nothing to checkpoint; the scan

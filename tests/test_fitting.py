@@ -14,6 +14,7 @@ import pytest
 from fitting import losses, scenes, solve
 from fitting.problem import Joint, Problem, simulate_at
 from fitting.targets import Camera, Target
+from jaxerode import timestep
 
 
 @functools.cache
@@ -110,6 +111,15 @@ def test_joint_of_like_experiments_runs_one_batched_rollout():
         np.testing.assert_allclose(np.asarray(batched[k]), ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
     later = Problem(problems[1].scene, {"acid.A": 120.0, "acid.B": 1000.0}, [Target(0.02, 0, "sdf", target)])
     assert not Joint([problems[0], later]).batched
+    # plans of other lengths in room for more: the steps only one takes are taken by it alone,
+    # those no problem takes by none (skipped outside the vmap), in value and in reverse mode
+    problems[1]._set_plan(timestep.Plan(steps * 0.02, (2 * steps,)))
+    for p in problems:
+        p._reserve((2 * steps + 2,))
+    grads = jax.jit(jax.grad(joint.loss))(theta)
+    looped = sum(jax.jit(jax.grad(p.loss))(theta) for p in problems)
+    assert np.max(np.abs(np.asarray(looped))) > 0
+    np.testing.assert_allclose(np.asarray(grads), np.asarray(looped), rtol=1e-12)
 
 
 CONSTANTS = {

@@ -194,10 +194,13 @@ def test_a_frame_file_of_jaxerode_run_is_a_target_met_to_round_off(flume_run):
     # the recovery from a far start: test_fit_command_takes_a_frame_file_and_reports_progress
 
 
-def test_a_runs_outline_svg_is_a_target_met_and_recovered(flume_run):
+@pytest.mark.parametrize("mesh_as", ["points", "surface"])
+def test_a_runs_outline_svg_is_a_target_met_and_recovered(flume_run, mesh_as):
     """The run's outline SVG at t = 0.2 s (``contours/frame_0002.svg``) is a points target: the
     simulated level set at its points, met to the SVG's 7 digits at the run's constants, and
-    k, tau_c recovered within 2% from a start 3x off in opposite directions."""
+    k, tau_c recovered within 2% from a start 3x off in opposite directions. Two-sided
+    (``mesh_as="surface"``: the simulated surface against the outline's distance too) the same,
+    met to within a few thousandths of a cell (RMS) at the truth."""
     from jaxerode import scene as sc
 
     path, folder, summary = flume_run
@@ -205,16 +208,20 @@ def test_a_runs_outline_svg_is_a_target_met_and_recovered(flume_run):
     g = scene.config.grid
     domain = (tuple(g.origin), tuple(o + n * h for o, n, h in zip(g.origin, g.shape, g.spacing)))
     svg = folder / "run" / "contours" / "frame_0002.svg"
-    target = Target.from_file(svg, 0.2, scene.state.bodies, 0, bounds=domain)
+    target = Target.from_file(svg, 0.2, scene.state.bodies, 0, bounds=domain, mesh_as=mesh_as)
     assert target.kind == "points" and len(target.data) > 30
+    assert (target.distance is None) == (mesh_as == "points")
     truth = {"erosion.k": 0.03, "erosion.tau_c": 2.5}
     problem = Problem(scene, {"erosion.k": 0.01, "erosion.tau_c": 7.5}, [target])
     at_truth = problem.parameters.theta(truth)
     problem.replan(at_truth)
     assert problem.plan.substeps == tuple(r["substeps"] for r in summary["per_frame"][1:])
-    assert float(problem.jitted_loss(at_truth)) < 1e-9  # squared body cells, mean over the outline
+    # squared body cells, mean over the outline (and the simulated outline)
+    assert float(problem.jitted_loss(at_truth)) < (1e-9 if mesh_as == "points" else 1e-5)
     result = solve.fit(problem, max_steps=30)
     assert result.converged and _rel_err(result.values, truth) < 0.02, (result.values, result.reason)
+    if mesh_as == "surface":
+        assert problem.iou(result.theta)[0] > 0.99  # the outline's inside against the fit's
 
 
 def test_fit_command_takes_a_frame_file_and_reports_progress(flume_run, capsys):

@@ -358,6 +358,41 @@ def test_surface_residual_values_and_gradient():
     _fd_check(loss, jnp.asarray(shift))
 
 
+def test_outline_distance_and_the_two_sided_points_target():
+    """A disc's outline (400 world vertices, seen through a rotated, scaled frame) gives the disc's
+    signed distance on the body grid to within the polygon's sagitta; with that distance a
+    "points" target also sees a piece of the simulated body that the target lacks (an island
+    away from the outline), which the simulated level set at the outline's points cannot."""
+    frame = Frame.make(2, translation=(0.3, -0.1), rotation=0.7, scale=1.5)
+    bodies, slot = _disc_body(frame)
+    angle = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    local = C2 + R2 * np.stack([np.cos(angle), np.sin(angle)], -1)
+    world = np.asarray(frame.to_world(jnp.asarray(local)))
+    d = T.outline_to_sdf([(world, True)], bodies, slot)
+    exact = _sphere_phi(SHAPE2, H2, O2, C2, R2)
+    sagitta = R2 * (1 - np.cos(np.pi / 400))
+    np.testing.assert_allclose(d, exact, atol=1.01 * sagitta)
+    # a hole (a second, inner ring) is outside by the even-odd rule
+    hole = np.asarray(frame.to_world(jnp.asarray(C2 + 0.2 * (local - C2))))
+    d2 = T.outline_to_sdf([(world, True), (hole, True)], bodies, slot)
+    np.testing.assert_allclose(d2, np.maximum(exact, 0.2 * R2 - (exact + R2)), atol=1.01 * sagitta)
+    with pytest.raises(ValueError, match="no outline is closed"):
+        T.outline_to_sdf([(world, False)], bodies, slot)
+    # the simulated body: the disc and an island in the corner (a second disc of 0.1 radius)
+    sim = jnp.asarray(np.minimum(exact, _sphere_phi(SHAPE2, H2, O2, np.array([-0.6, -0.6]), 0.1)))
+    shares = T.outline_shares(world, closed=True)
+    one = L.points_residual(sim, bodies, slot, world, shares)
+    assert float(jnp.max(jnp.abs(one))) < 1e-3 * H2  # blind to the island
+    two = L.surface_residual(sim, bodies, slot, world, d, 1.5 * 2 * H2, shares)
+    clean = L.surface_residual(jnp.asarray(exact), bodies, slot, world, d, 1.5 * 2 * H2, shares)
+    island = float(jnp.sum(two**2) - jnp.sum(clean**2))
+    # about the island's circumference (world 1.5 * 2 pi 0.1) times its centre's squared
+    # distance to the disc (its near and far sides average out to within a few per cent)
+    gap = 1.5 * (np.linalg.norm(np.array([-0.6, -0.6]) - C2) - R2)
+    assert 0.9 < island / (1.5 * 2 * np.pi * 0.1 * gap**2) < 1.25
+    assert float(jnp.sum(clean**2)) < 1e-4 * island
+
+
 def test_target_surface_points_3d_through_frame():
     bodies, slot = _sphere_body()
     target = _sphere_phi(SHAPE3, H3, O3, C3, R3)

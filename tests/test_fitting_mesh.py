@@ -26,16 +26,22 @@ def _rel_err(values, truth):
 def test_3d_obj_mesh_of_a_run_is_a_target(tmp_path):
     """A tablet corroding in acid at A = 25 (the example's is 60), run by ``jaxerode run``; its
     OBJ at t = 0.2 s is a points target: the loss at the truth is round-off, and A is recovered
-    within 2% from 3x above."""
+    within 2% from 3x above. Two-sided (the simulated surface against the mesh's distance too)
+    the loss at the truth is within a hundredth of a cell (RMS) and A recovered the same."""
     raw = scenes.bath3d(steps=10, A=25.0)
     raw["time"] = {"frames": 2, "frame_dt": 0.1, "dt": 0.02}
     scene, run = _run(tmp_path, raw)
     mesh = run / "meshes" / "metal_0002.obj"
-    target = Target.from_file(mesh, 0.2, scene.state.bodies, 0)
-    assert target.kind == "points" and len(target.data) > 500
     truth = {"acid.A": 25.0}
-    problem = Problem(scene, {"acid.A": 75.0}, [target])
-    at_truth = problem.parameters.theta(truth)
-    assert float(problem.jitted_loss(at_truth)) < 1e-9
-    result = solve.fit(problem, max_steps=30)
-    assert result.converged and _rel_err(result.values, truth) < 0.02, (result.values, result.reason)
+    for mesh_as, at_truth_loss in (("points", 1e-9), ("surface", 5e-5)):
+        target = Target.from_file(mesh, 0.2, scene.state.bodies, 0, mesh_as=mesh_as)
+        assert target.kind == "points" and len(target.data) > 500
+        problem = Problem(scene, {"acid.A": 75.0}, [target])
+        at_truth = problem.parameters.theta(truth)
+        assert float(problem.jitted_loss(at_truth)) < at_truth_loss, mesh_as
+        result = solve.fit(problem, max_steps=30)
+        assert result.converged and _rel_err(result.values, truth) < 0.02, (
+            mesh_as,
+            result.values,
+            result.reason,
+        )
