@@ -176,7 +176,7 @@ def silhouette_residual(mask, target):
 
 
 # Newton steps onto the simulated surface: one leaves corner cells (where phi is no distance)
-# short of it; three halved the mismatch at the truth on a run's eroded flume outline.
+# short of it (CHANGELOG.md has the mismatch at the truth with one and with three).
 _NEWTON_STEPS = 3
 
 
