@@ -388,9 +388,9 @@ def mesh_target(ndim: int, max_steps: int) -> dict:
         domain = (tuple(g.origin), tuple(o + n * h for o, n, h in zip(g.origin, g.shape, g.spacing)))
         frame = os.path.join(run, "frames", "frame_00002.npz")
         mesh = (
-            os.path.join(run, "contours", "frame_0002.svg")
+            os.path.join(run, "contours", "frame_00002.svg")
             if ndim == 2
-            else os.path.join(run, "meshes", "metal_0002.obj")
+            else os.path.join(run, "meshes", "metal_00002.obj")
         )
         targets = {
             "mesh": Target.from_file(mesh, 0.2, bodies, 0, bounds=domain),
@@ -442,7 +442,7 @@ def fit_3d(steps: int, n: int, cells: int, max_steps: int) -> dict:
         t0 = time.perf_counter()
         scene, run = _run_scene(folder, raw)
         run_s = time.perf_counter() - t0
-        mesh = os.path.join(run, "meshes", "block_0001.obj")
+        mesh = os.path.join(run, "meshes", "block_00001.obj")
         target = Target.from_file(mesh, frame_dt, scene.state.bodies, 0)
         start = {"erosion.k": 2 * truth["erosion.k"], "erosion.tau_c": 0.5 * truth["erosion.tau_c"]}
         t1 = time.perf_counter()

@@ -72,8 +72,8 @@ def build_scene(case: str, frozen: bool):
         dt = scene.dt
     else:
         # the outer loop's choice for the first frame: the CFL bound at the scene's speeds
-        speed = je.simulate.speed_bound(scene.config, scene.state, scene.params)
-        dt = scene.frame_dt / je.simulate.substeps(scene, speed)
+        speed = je.timestep.speed_bound(scene.config, scene.state, scene.params)
+        dt = scene.frame_dt / je.timestep.substeps(scene, speed)
     state = je.State(**{**vars(state), "dt": jnp.asarray(dt, state.pressure.dtype)})
     return cfg, state, jax.tree.map(lambda a: a, params)
 

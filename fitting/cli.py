@@ -200,13 +200,11 @@ def run(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # gradients and Gauss-Newton steps need float64
-    import skimage.io
-
     from jaxerode.scene import load_scene
 
     from . import report, solve
     from .problem import Problem
-    from .targets import Target, frame_bodies
+    from .targets import Target, frame_bodies, read_image
 
     scene = load_scene(args.scene)
     if args.list_free:
@@ -233,7 +231,9 @@ def run(args) -> int:
         if path.lower().endswith(".png"):
             if not os.path.isfile(path):
                 raise FileNotFoundError(2, "No such file or directory", path)
-            img = skimage.io.imread(path)
+            # Checked and decoded before any work: a corrupt file or a decompression bomb is a
+            # one-line ValueError naming it (exit status 2), never a traceback.
+            img = read_image(path)
             pixels = tuple(int(x) for x in args.pixels.split(",")) if args.pixels else img.shape[:2]
             camera = camera_from_spec(args.camera, bodies, info.slot, pixels)
         if path.lower().endswith(".npz") and os.path.isfile(path) and frame_bodies(path):

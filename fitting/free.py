@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxerode import laws
 from jaxerode import scene as sc
 from jaxerode.world import Params
 
@@ -83,6 +84,17 @@ _FLUID = {
 _WIDEN = 1e3
 
 
+def _law_constants(law: str) -> dict | None:
+    """(transform, range, unit) of each per-body constant of ``law``: a built-in law's table here,
+    or a registered law's declared constants (:mod:`jaxerode.laws`); None for no such law."""
+    if law in _BODY_LAWS:
+        return _BODY_LAWS[law]
+    cls = laws.REGISTRY.get(law)
+    if cls is None:
+        return None
+    return {k: (c.transform, c.fit_range, c.unit) for k, c in cls.constants.items()}
+
+
 def default_range(name: str):
     """The default range ``(lo, hi)`` (SI units) of the free parameter ``name``, or None."""
     return _defaults(name.strip().split("."))[1]
@@ -92,10 +104,10 @@ def _defaults(parts):
     """(transform, range, unit) of a free-parameter name split at its dots."""
     if parts and parts[0] == "settling":
         parts = ["sediment"] + parts[1:]
-    if len(parts) == 4 and parts[0] == "bodies" and parts[2] in _BODY_LAWS:
-        return _BODY_LAWS[parts[2]][parts[3]]
-    if len(parts) == 2 and parts[0] in _BODY_LAWS and parts[1] in _BODY_LAWS[parts[0]]:
-        return _BODY_LAWS[parts[0]][parts[1]]
+    if len(parts) == 4 and parts[0] == "bodies" and _law_constants(parts[2]):
+        return _law_constants(parts[2])[parts[3]]
+    if len(parts) == 2 and parts[1] in (_law_constants(parts[0]) or {}):
+        return _law_constants(parts[0])[parts[1]]
     if len(parts) == 2 and parts[0] == "acid":
         return _ACID_GLOBAL[parts[1]]
     if len(parts) == 2 and parts[0] == "sediment":
@@ -228,22 +240,29 @@ def _check_start(name, start, transform, bounds):
 
 
 def _slots(scene: sc.Scene, law: str) -> list[tuple[str, int]]:
-    """(name, slot) of the bodies that have ``law`` (``erosion`` or ``acid``)."""
-    flag = {"erosion": "erodes", "acid": "reacts"}[law]
-    return [(b.name, b.slot) for b in scene.bodies if getattr(b, flag)]
+    """(name, slot) of the bodies that have ``law`` (``erosion``, ``acid`` or a registered law)."""
+    if law in _BODY_LAWS:
+        flag = {"erosion": "erodes", "acid": "reacts"}[law]
+        return [(b.name, b.slot) for b in scene.bodies if getattr(b, flag)]
+    return [(b.name, b.slot) for b in scene.bodies if law in b.laws]
+
+
+def _body_laws(scene: sc.Scene) -> list[str]:
+    """The per-body laws of ``scene`` with constants: erosion, acid and its registered laws."""
+    return [law for law in _BODY_LAWS if getattr(scene.params, law) is not None] + [
+        law.name for law in scene.config.laws
+    ]
 
 
 def available(scene: sc.Scene) -> list[str]:
     """Every free-parameter name the scene has, in a stable order."""
     p = scene.params
     names = []
-    for law in ("erosion", "acid"):
-        if getattr(p, law) is None:
-            continue
+    for law in _body_laws(scene):
         bodies = _slots(scene, law)
         if not bodies:
             continue
-        consts = list(_BODY_LAWS[law])
+        consts = list(_law_constants(law))
         names += [f"{law}.{c}" for c in consts if not (c == "tau_c_map" and len(bodies) > 1)]
         for name, _ in bodies:
             names += [f"bodies.{name}.{law}.{c}" for c in consts]
@@ -304,7 +323,7 @@ def resolve(
         unknown()
     shape: tuple[int, ...] = ()
     mask = None
-    if parts[0] in ("erosion", "acid") and parts[1] in _BODY_LAWS[parts[0]]:
+    if len(parts) == 2 and parts[0] in _body_laws(scene) and parts[1] in _law_constants(parts[0]):
         law, const = parts
         slots = [s for _, s in _slots(scene, law)]
     elif parts[0] == "bodies" and len(parts) == 4:
@@ -313,9 +332,12 @@ def resolve(
     else:
         law = const = None
     if law is not None:
-        default_transform, default_bounds, unit = _BODY_LAWS[law][const]
+        default_transform, default_bounds, unit = _law_constants(law)[const]
         field = "tau_c" if const == "tau_c_map" else const
-        get_all = lambda q, law=law, field=field: getattr(getattr(q, law), field)
+        if law in _BODY_LAWS:
+            get_all = lambda q, law=law, field=field: getattr(getattr(q, law), field)
+        else:
+            get_all = lambda q, law=law, field=field: q.laws[law][field]
         arr = np.asarray(get_all(p))
         if const == "tau_c":
             # one stress over the body's free cells; protected cells keep their huge value

@@ -12,7 +12,7 @@ import numpy as np
 import skimage.draw
 import skimage.io
 
-from jaxerode import meshes, simulate
+from jaxerode import meshes, outputs
 from jaxerode import scene as sc
 from jaxerode.files import atomic_write
 
@@ -111,7 +111,7 @@ def fitted_scene(raw: dict, scene: sc.Scene, values: dict, out_dir: str, stem: s
 
     def body_tables(law, only=None):
         for i, info in enumerate(scene.bodies):
-            has = info.erodes if law == "erosion" else info.reacts
+            has = {"erosion": info.erodes, "acid": info.reacts}.get(law, law in info.laws)
             if has and (only is None or info.name == only):
                 yield i, info, raw["bodies"][i].setdefault(law, {})
 
@@ -123,7 +123,7 @@ def fitted_scene(raw: dict, scene: sc.Scene, values: dict, out_dir: str, stem: s
         if parts[0] in ("erosion", "acid") and parts[1] in ("heat", "heat_capacity", "temperature"):
             raw.setdefault("acid", {})[parts[1]] = float(value)
             continue
-        if parts[0] in ("erosion", "acid") or parts[0] == "bodies":
+        if parts[0] in ("erosion", "acid", *(law.name for law in scene.config.laws)) or parts[0] == "bodies":
             law, const, only = (
                 (parts[0], parts[1], None) if parts[0] != "bodies" else (parts[2], parts[3], parts[1])
             )
@@ -299,7 +299,7 @@ def write_loss_plot(path: str, history) -> str:
 def write_shape(bodies, slot: int, path_stem: str) -> str:
     """The body's surface: an OBJ mesh in 3D, an SVG outline in 2D (world coordinates); returns the
     path written."""
-    phi, grid, frame = simulate.body_view(bodies, slot)
+    phi, grid, frame = outputs.body_view(bodies, slot)
     if phi.ndim == 3:
         path = path_stem + ".obj"
         meshes.export_mesh(meshes.marching_cubes(phi, grid, frame), path)

@@ -536,11 +536,13 @@ def fit(
         mode: ``"fwd"`` or ``"bwd"`` derivatives (default: forward for least squares, reverse for
             minimisers).
         max_steps: most solver steps per start.
-        rtol, atol: optimistix's relative and absolute tolerances on the parameters and loss;
-            also, an accepted step that moves every unconstrained parameter by at most
-            ``rtol * max(1, |theta|)`` and the loss by at most ``rtol * loss + atol`` ends the
-            fit as converged. ``rtol`` defaults to 1e-6 in float64 and 1e-4 (about the root of
-            the float's resolution, where a float32 rollout's loss stops falling) in float32.
+        rtol: optimistix's relative tolerance on the parameters and loss; also, an accepted
+            step that moves every unconstrained parameter by at most ``rtol * max(1, |theta|)``
+            and the loss by at most ``rtol * loss + atol`` ends the fit as converged. Defaults
+            to 1e-6 in float64 and 1e-4 (about the root of the float's resolution, where a
+            float32 rollout's loss stops falling) in float32.
+        atol: optimistix's absolute tolerance on the parameters and loss (and the ``atol`` of
+            the convergence test above).
         patience: stop as unable to improve after this many rejected steps in a row.
         theta0: the unconstrained start (default: the free parameters' start values).
         callback: ``callback(Progress)`` after every step.

@@ -221,6 +221,80 @@ class Camera:
 # Silhouettes from images.
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# A target image larger than this is refused from its header, before decoding: a PNG of a few
+# bytes can declare billions of pixels (a decompression bomb) that the decoder would allocate.
+MAX_IMAGE_PIXELS = 2**26  # 64 Mpixel, e.g. 8192 x 8192
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def png_size(path) -> tuple[int, int]:
+    """The ``(rows, cols)`` a PNG file declares in its header, read without decoding the pixels.
+
+    Raises ``ValueError`` naming the file if it is missing, is not a PNG, or declares no pixels or
+    more than ``MAX_IMAGE_PIXELS``.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"read_image: no such file {path!r}")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as e:
+        raise ValueError(f"read_image: cannot read {path!r}: {_one_line(e.strerror or e)}") from None
+    if head[:8] != _PNG_SIGNATURE:
+        raise ValueError(
+            f"read_image: {path!r} is not a PNG file (its first bytes are not the PNG signature)"
+        )
+    if len(head) < 24 or head[12:16] != b"IHDR":
+        raise ValueError(f"read_image: {path!r} is not a valid PNG file (no IHDR header after the signature)")
+    cols, rows = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if not 0 < rows * cols <= MAX_IMAGE_PIXELS:
+        raise ValueError(
+            f"read_image: {path!r} declares {cols} x {rows} pixels; a target image has 1 to "
+            f"{MAX_IMAGE_PIXELS} pixels ({MAX_IMAGE_PIXELS // 2**20} Mpixel)"
+        )
+    return rows, cols
+
+
+def read_image(path) -> np.ndarray:
+    """Decode a PNG target: ``(rows, cols)`` or ``(rows, cols, channels)``, the file's own dtype.
+
+    The header is checked first (:func:`png_size`); a file that cannot be decoded (corrupt,
+    truncated) raises ``ValueError`` with a one-line message naming it.
+    """
+    import warnings
+
+    import skimage.io
+
+    path = os.fspath(path)
+    rows, cols = png_size(path)
+    try:
+        with warnings.catch_warnings():
+            try:
+                from PIL.Image import DecompressionBombWarning
+
+                # PIL only warns between its two limits; that is a bomb all the same.
+                warnings.simplefilter("error", DecompressionBombWarning)
+            except ImportError:  # another imageio backend: the header check above still holds
+                pass
+            image = np.asarray(skimage.io.imread(path))
+    except MemoryError:
+        raise ValueError(
+            f"read_image: {path!r} ({cols} x {rows} pixels): out of memory decoding it"
+        ) from None
+    except Exception as e:  # noqa: BLE001 (PIL and imageio raise many types for a malformed file)
+        raise ValueError(f"read_image: cannot read {path!r} as an image: {_one_line(e)[:200]}") from None
+    if image.shape[:2] != (rows, cols):
+        raise ValueError(
+            f"read_image: {path!r} decodes to shape {image.shape}, its header says {rows} x {cols} pixels"
+        )
+    return image
+
+
 def _as_unit_float(image: np.ndarray) -> np.ndarray:
     if image.dtype == bool:
         return image.astype(np.float64)
@@ -238,18 +312,17 @@ def load_silhouette(path, camera: Camera | None = None, threshold: float = 0.5) 
     (ITU-R 709 weights, 0.2125 R + 0.7154 G + 0.0721 B) is ``< threshold``: dark on light.
     Row 0 is the top of the picture (see :class:`Camera`).
 
-    Raises ``ValueError`` naming the file if it is missing, unreadable, not 2D grey/RGB(A), or its
-    size differs from ``camera.pixels``.
+    Raises ``ValueError`` naming the file if it is missing, unreadable (see :func:`read_image`: a
+    corrupt file, or one past ``MAX_IMAGE_PIXELS``), not 2D grey/RGB(A), or its size differs from
+    ``camera.pixels``.
     """
-    import skimage.io
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"load_silhouette: no such file {path!r}")
     try:
-        image = np.asarray(skimage.io.imread(path))
-    except Exception as e:  # imageio raises many types for a malformed file
-        raise ValueError(f"load_silhouette: cannot read {path!r} as an image: {e}") from e
+        image = read_image(path)
+    except ValueError as e:
+        raise ValueError(f"load_silhouette: {str(e).removeprefix('read_image: ')}") from None
     image = _as_unit_float(image)
     if image.ndim == 2:
         grey, alpha = image, None

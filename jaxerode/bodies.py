@@ -156,7 +156,8 @@ def add_body(
         origin: local position of the lower corner of cell 0 (local length); default zeros.
         frame: local -> world frame; default identity.
         density: a number or an array like ``phi`` (mass / length^3).
-        velocity, angular_velocity: rigid velocity of the frame origin (length/time, rad/time).
+        velocity: rigid velocity of the frame origin (length/time).
+        angular_velocity: rigid angular velocity of the frame (rad/time).
 
     Returns ``(bodies, index)``. Growing the capacity changes array shapes (one recompilation).
     """

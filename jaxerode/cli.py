@@ -1,13 +1,14 @@
 """The ``jaxerode`` command: run, list and check scenes.
 
-    jaxerode run [SCENE] --out DIR [--frames N] [--resume] [--quiet]
+    jaxerode run [SCENE] --out DIR [--frames N] [--resume] [--overwrite] [--quiet]
     jaxerode scenes
     jaxerode check SCENE
     jaxerode fit SCENE --target FILE --free NAMES --out DIR   (from the fitting package)
 
-SCENE is a ``.toml`` file or the name of a built-in scene (default ``plume``). Exit status: 0 on
-success, 2 for a bad scene or command line (one line on stderr, ``jaxerode: error: ...``), 1 when
-the simulation goes unstable (NaN or CFL), 130 when interrupted.
+SCENE is a ``.toml`` file or the name of a built-in scene (default ``stream3d``). Exit status: 0 on
+success, 2 for a bad scene, command line or output folder (one line on stderr,
+``jaxerode: error: ...``), 1 when the simulation goes unstable (NaN or CFL) or an output cannot be
+written, 130 when interrupted.
 
 Commands other than ``scenes`` and ``check`` keep their compiled programs on disk between runs
 (JAX's persistent compilation cache, for the whole process), so running the same scene again
@@ -48,9 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument(
         "scene",
         nargs="?",
-        default="plume",
+        default="stream3d",
         metavar="SCENE",
-        help="a .toml scene file or a built-in scene name (default: plume)",
+        help="a .toml scene file or a built-in scene name (default: stream3d)",
     )
     r.add_argument("--out", required=True, metavar="DIR", help="output folder")
     r.add_argument(
@@ -60,6 +61,9 @@ def _parser() -> argparse.ArgumentParser:
         help="simulate up to frame N instead of the scene's time.frames",
     )
     r.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+    r.add_argument(
+        "--overwrite", action="store_true", help="replace another scene's outputs in DIR (refused without)"
+    )
     r.add_argument("--quiet", action="store_true", help="no progress line")
     sub.add_parser("scenes", help="list the built-in scenes")
     c = sub.add_parser("check", help="validate a scene and print a one-line summary")
@@ -96,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     # Imported here so that ``--help`` and argument errors answer without loading JAX.
     from .scene import SceneError, builtin_description, builtin_scenes, load_scene
+    from .outputs import OutputError
     from .simulate import SimulationError, run
 
     # Every command that simulates (run, and plug-ins such as fit) gains from the cache; these two
@@ -118,7 +123,14 @@ def main(argv: list[str] | None = None) -> int:
             print(scene.summary_line())
             return 0
 
-        summary = run(scene, args.out, resume=args.resume, progress=not args.quiet, frames=args.frames)
+        summary = run(
+            scene,
+            args.out,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+            frames=args.frames,
+        )
         if not args.quiet:
             ms = summary["ms_per_step"]
             rate = "-" if ms is None else f"{ms:.1f}"
@@ -128,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         return 0
-    except SceneError as e:
+    except (SceneError, OutputError) as e:
         return _fail(e, 2)
     except SimulationError as e:
         return _fail(e, 1)
@@ -143,6 +155,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     except OSError as e:  # writing the outputs: a full disk, a read-only folder
         return _fail(f"{e.filename}: {e.strerror}" if e.filename else e, 1)
+    except MemoryError:
+        return _fail(
+            "out of memory; use a smaller grid (grid.shape, bodies.cells) or fewer fields"
+            + (f" (outputs so far in {args.out})" if getattr(args, "out", None) else ""),
+            1,
+        )
+    except RecursionError:
+        return _fail("nesting too deep (a scene's tables or CSG tree)", 2)
     except RuntimeError as e:  # a fit that cannot go on (fitting.solve.FitError)
         return _fail(e, 1)
     except ValueError as e:  # a bad free-parameter name, target or camera (plug-in commands)

@@ -34,7 +34,8 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
         theta: 1 for backward Euler, 1/2 for Crank-Nicolson.
         diag_bound: an upper bound of the diagonal of ``-lap`` (1/length^2), for Jacobi.
 
-    Returns ``(q_new, stats)`` (``num_steps``, and ``residual`` relative to the right-hand side).
+    Returns ``(q_new, stats)`` (``num_steps``, ``residual`` relative to the right-hand side, and
+    ``converged``).
     """
     zero = jnp.zeros_like(q)
     lap0 = lap(zero)
@@ -96,4 +97,5 @@ def diffuse_velocity(u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0
         stats.append(st)
     # the worst of the components' solves
     worst = {k: jnp.max(jnp.stack([st[k] for st in stats])) for k in ("num_steps", "residual")}
+    worst["converged"] = jnp.all(jnp.stack([st["converged"] for st in stats]))
     return tuple(out), worst

@@ -29,6 +29,13 @@ def atomic_write(path: str, write, make_dirs: bool = False) -> None:
         write(tmp)
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        # Name the file the caller asked for, not its temporary twin.
+        if e.filename == tmp or e.filename is None:
+            raise OSError(e.errno, e.strerror or str(e), path) from e
+        raise
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)

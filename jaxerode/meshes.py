@@ -687,7 +687,7 @@ def draw_contours(image, curves, bounds, color=(255, 255, 255)) -> np.ndarray:
     """Polylines (world coordinates) drawn on a copy of an RGB image, one pixel wide.
 
     ``image`` is ``(H, W, 3)`` uint8 showing the world rectangle ``bounds = ((xmin, ymin), (xmax,
-    ymax))`` the way :func:`jaxerode.simulate.preview_image` does: row 0 at the top (largest y),
+    ymax))`` the way :func:`jaxerode.outputs.preview_image` does: row 0 at the top (largest y),
     column 0 at the left (smallest x), each pixel an equal share of the extent. Each segment is
     sampled at least twice per pixel and every pixel it passes through is set to ``color``;
     points outside the image are skipped. Returns the new image.

@@ -38,7 +38,7 @@ import numpy as np
 from . import bodies as solid
 from . import boundary as bc
 from . import density as density_fields
-from . import levelset
+from . import laws, levelset
 from . import shapes as prim
 from .fluid.advect import SCHEMES
 from .fluid.pressure import PressureConfig
@@ -49,12 +49,9 @@ from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .shapes import SHAPES, Obstacle
-from .timestep import levelset_rates, speed_bound
+from .errors import SceneError
+from .timestep import check_fixed_dt
 from .world import Config, Params, ScalarField, State, make_params, make_state
-
-
-class SceneError(ValueError):
-    """A scene that cannot be read or is invalid; the message names the file, key path and value."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -73,12 +70,13 @@ class _Ctx:
     fields: tuple[str, ...] = ()
     base_dir: str = "."  # where the files a scene names (meshes, densities) are looked up
     files: list = dataclasses.field(default_factory=list)  # the files read, for the fingerprint
+    where: str = ""  # the key being read, for an error that no parser reports (RecursionError, ...)
 
     def fail(self, path: str, value: Any, message: str):
-        raise SceneError(f"{self.source}: {path} = {_fmt(value)}: {message}")
+        raise SceneError(_one_line(f"{self.source}: {path} = {_fmt(value)}: {message}"))
 
     def fail_key(self, path: str, message: str):
-        raise SceneError(f"{self.source}: {path}: {message}")
+        raise SceneError(_one_line(f"{self.source}: {path}: {message}"))
 
 
 Parser = Callable[[Any, str, _Ctx], Any]
@@ -95,19 +93,66 @@ class Key:
 
 def _fmt(value: Any, limit: int = 60) -> str:
     """A value as TOML would spell it, shortened for messages."""
-    if isinstance(value, bool):
-        s = "true" if value else "false"
-    elif isinstance(value, str):
-        s = json.dumps(value)
-    elif isinstance(value, float):
-        s = repr(value)  # nan, inf and -inf are spelled as in TOML too
-    elif isinstance(value, (list, tuple)):
-        s = "[" + ", ".join(_fmt(v, limit) for v in value) + "]"
-    elif isinstance(value, dict):
-        s = "{ " + ", ".join(f"{k} = {_fmt(v, limit)}" for k, v in value.items()) + " }"
-    else:
-        s = repr(value)
+    s = _spell(value, limit + 1, 0)
     return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+# Containers deeper than this are spelled [...] in messages (a deeply nested value must not
+# exhaust the recursion limit while its error is being written).
+_FMT_DEPTH = 8
+
+
+def _spell(value: Any, budget: int, depth: int) -> str:
+    """``value`` as TOML spells it, stopping soon after ``budget`` characters (a huge array or
+    string costs no more than a short one)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        # str() of an integer past 4300 digits raises ValueError; nobody reads such a number anyway.
+        if value.bit_length() > 256:
+            return f"<an integer of {int(value.bit_length() * math.log10(2)) + 1} digits>"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value[:budget])
+    if isinstance(value, float):
+        return repr(value)  # nan, inf and -inf are spelled as in TOML too
+    if isinstance(value, (list, tuple, dict)):
+        if depth >= _FMT_DEPTH:
+            return "[...]" if not isinstance(value, dict) else "{...}"
+        items = value.items() if isinstance(value, dict) else ((None, v) for v in value)
+        parts, used = [], 2
+        for k, v in items:
+            if used > budget:
+                parts.append("...")
+                break
+            text = _spell(v, budget - used, depth + 1)
+            if k is not None:
+                text = f"{_key_text(k)} = {text}"
+            parts.append(text)
+            used += len(text) + 2
+        if isinstance(value, dict):
+            return "{ " + ", ".join(parts) + " }"
+        return "[" + ", ".join(parts) + "]"
+    return repr(value)[:budget]
+
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+# Characters that end a line for str.splitlines (and the other control characters).
+_LINE_BREAKS = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def _key_text(key: Any) -> str:
+    """A key as TOML spells it: bare when it can be, else quoted (and shortened)."""
+    key = str(key)
+    if _BARE_KEY.match(key) and len(key) <= 60:
+        return key
+    return json.dumps(key if len(key) <= 60 else key[:57] + "...")
+
+
+def _one_line(message: str) -> str:
+    """``message`` with every character that would break the line escaped (the standard is one
+    line per error, whatever the file holds)."""
+    return _LINE_BREAKS.sub(lambda m: f"\\x{ord(m.group()):02x}", message)
 
 
 def _suggest(word: str, options) -> str:
@@ -119,6 +164,7 @@ def _suggest(word: str, options) -> str:
 
 
 def _join(path: str, key: str) -> str:
+    key = _key_text(key)
     return f"{path}.{key}" if path else key
 
 
@@ -133,15 +179,29 @@ def _typename(value: Any) -> str:
     }.get(type(value), type(value).__name__)
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)  # the smallest normal float32 (1.18e-38)
+
+
 def number(*, low=None, high=None, low_open=False, high_open=False, finite=True) -> Parser:
-    """A float (ints accepted, booleans rejected) in the given range."""
+    """A float (ints accepted, booleans rejected) in the given range; a finite one must also be
+    within float32's range (magnitude at most 3.4e38), the precision ``jaxerode run`` uses."""
 
     def parse(v, path, ctx):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             ctx.fail(path, v, f"must be a number, got {_typename(v)}")
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:  # an integer past float64's range
+            ctx.fail(path, v, f"is too large (must be at most {FLOAT32_MAX:.3g} in magnitude)")
         if finite and not math.isfinite(v):
             ctx.fail(path, v, "must be finite")
+        if finite and abs(v) > FLOAT32_MAX:
+            ctx.fail(
+                path,
+                v,
+                f"is out of float32's range (at most {FLOAT32_MAX:.3g} in magnitude; jaxerode runs in float32)",
+            )
         if low is not None and (v <= low if low_open else v < low):
             ctx.fail(
                 path,
@@ -162,14 +222,24 @@ NONNEGATIVE = number(low=0.0)
 ANY_NUMBER = number()
 
 
-def integer(*, low=None) -> Parser:
-    """An integer (floats and booleans rejected), at least ``low``."""
+# The largest integer any key takes: the simulator counts steps, iterations and cells in int32.
+INT32_MAX = 2**31 - 1
+
+
+def integer(*, low=None, high=None) -> Parser:
+    """An integer (floats and booleans rejected) in ``[low, high]``; ``high`` is at most
+    ``INT32_MAX`` (2**31 - 1) whatever is asked, so that no integer key can overflow an int32."""
+    high = INT32_MAX if high is None else min(high, INT32_MAX)
 
     def parse(v, path, ctx):
         if isinstance(v, bool) or not isinstance(v, int):
             ctx.fail(path, v, f"must be an integer, got {_typename(v)}")
         if low is not None and v < low:
             ctx.fail(path, v, f"must be >= {low}")
+        if v > high:
+            ctx.fail(path, v, f"must be <= {high}" + (" (int32)" if high == INT32_MAX else ""))
+        if v < -INT32_MAX:
+            ctx.fail(path, v, f"must be >= {-INT32_MAX} (int32)")
         return v
 
     return parse
@@ -270,18 +340,45 @@ def read_table(raw: Any, spec: dict[str, Key], path: str, ctx: _Ctx) -> dict[str
     out = {}
     for k, key in spec.items():
         if k in raw:
-            out[k] = key.parse(raw[k], _join(path, k), ctx)
+            ctx.where = _join(path, k)
+            out[k] = key.parse(raw[k], ctx.where, ctx)
         elif key.default is _REQUIRED:
-            ctx.fail_key(_join(path, k), "missing (required)")
+            _missing(raw, spec, path, k, ctx)
         else:
             out[k] = key.default
     return out
+
+
+def _missing(raw: dict, known, path: str, key: str, ctx: _Ctx, what: str = "required"):
+    """Fail for the required ``key`` absent from ``raw``, naming a given key that looks like a
+    misspelling of it (``grid.shpe`` for ``grid.shape``)."""
+    given = [str(k) for k in raw if k not in known]
+    close = difflib.get_close_matches(key, given, n=1, cutoff=0.6)
+    close += [k for k in given if k and key.lower().startswith(k.lower()) and not close]
+    hint = f"; {_join(path, close[0])} is given: did you mean {key}?" if close else ""
+    ctx.fail_key(_join(path, key), f"missing ({what}{hint})")
 
 
 # ---------------------------------------------------------------------------------------------
 # The schema, one table per section.
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+# Upper bounds of the integer keys (docs/scenes.md lists them). Each is far above any real use and
+# low enough that a slip (an extra few zeros) is an error at once instead of a run that hangs,
+# allocates the machine's memory or overflows the int32 counters of the compiled loops.
+MAX_CELLS_PER_AXIS = 2**20  # fluid and body grids; the memory estimate bounds their product
+MAX_FRAMES = 10**6  # time.frames and output.every
+MAX_SUBSTEPS = 10**6  # time.max_substeps: fluid steps per frame
+MAX_PRESSURE_ITERATIONS = 100_000  # fluid.pressure.max_iterations (the default is 500)
+MAX_SMOOTHING = 100  # fluid.pressure.smoothing: sweeps per multigrid level (the default is 2)
+MAX_LEVELSET_SUBSTEPS = 1000  # solids.max_substeps: level-set substeps per fluid step
+MAX_REINIT_EVERY = 10**6  # solids.reinit_every: fluid steps between reinitialisations
+MAX_REINIT_ITERATIONS = 1000  # solids.reinit_iterations (about that many cells from the surface)
+MAX_BODIES = 65536  # solids.capacity: slots in the body stack
+MAX_BUBBLES = 2**24  # bubbles.capacity
+MAX_BIRTHS = 2**20  # bubbles.births_per_step
+MAX_PREVIEW_SIDE = 8192  # pixels per side of a preview drawn more than one pixel per cell
 # Names the output files and the NaN report use for themselves.
 RESERVED_NAMES = (
     "velocity",
@@ -328,26 +425,26 @@ SCENE = {
 }
 
 GRID = {
-    "shape": Key(vector(integer(low=2), length=None), _REQUIRED),
+    "shape": Key(vector(integer(low=2, high=MAX_CELLS_PER_AXIS), length=None), _REQUIRED),
     "size": Key(vector(POSITIVE)),
     "spacing": Key(scalar_or_vector(POSITIVE)),
     "origin": Key(vector(ANY_NUMBER)),
 }
 
 TIME = {
-    "frames": Key(integer(low=1), _REQUIRED),
+    "frames": Key(integer(low=1, high=MAX_FRAMES), _REQUIRED),
     "frame_dt": Key(POSITIVE, _REQUIRED),
     "dt": Key(POSITIVE),
     "cfl": Key(number(low=0.0, high=1.0, low_open=True), 0.9),
     "max_cfl": Key(POSITIVE, 4.0),
-    "max_substeps": Key(integer(low=1), 1000),
+    "max_substeps": Key(integer(low=1, high=MAX_SUBSTEPS), 1000),
 }
 
 PRESSURE = {
     "rtol": Key(number(low=0.0, high=1.0, low_open=True, high_open=True), 1e-5),
-    "max_iterations": Key(integer(low=1), 500),
+    "max_iterations": Key(integer(low=1, high=MAX_PRESSURE_ITERATIONS), 500),
     "preconditioner": Key(string(("multigrid", "jacobi", "none")), "multigrid"),
-    "smoothing": Key(integer(low=1), 2),
+    "smoothing": Key(integer(low=1, high=MAX_SMOOTHING), 2),
 }
 
 FLUID = {
@@ -421,12 +518,15 @@ OBSTACLE = {
 
 OUTPUT = {
     "preview": Key(string()),
-    "every": Key(integer(low=1), 1),
+    "every": Key(integer(low=1, high=MAX_FRAMES), 1),
     "fields": Key(vector(string(), length=None)),
     "preview_range": Key(vector(ANY_NUMBER, length=2)),
     "colormap": Key(string(COLORMAPS)),
-    "preview_scale": Key(integer(low=1)),
+    "preview_scale": Key(integer(low=1)),  # bounded by the size of the picture it makes (_output)
     "projection": Key(string(("max", "mid")), "max"),
+    "vtk": Key(boolean(), False),
+    "video": Key(boolean(), True),
+    "video_fps": Key(number(low=0.1, high=100.0), 10.0),
 }
 
 # Solid bodies ([solids], [[bodies]]): each body is a level set on a grid of its own (paper 4.1).
@@ -435,12 +535,12 @@ MESH_FORMATS = ("obj", "ply", "stl", "glb")
 MASS_METHODS = ("smooth", "count")
 
 SOLIDS = {
-    "capacity": Key(integer(low=1)),
+    "capacity": Key(integer(low=1, high=MAX_BODIES)),
     "scheme": Key(string(levelset.SCHEMES), "weno5"),
     "cfl": Key(number(low=0.0, high=1.0, low_open=True), 0.5),
-    "max_substeps": Key(integer(low=1), 4),
-    "reinit_every": Key(integer(low=0), 10),
-    "reinit_iterations": Key(integer(low=1), 10),
+    "max_substeps": Key(integer(low=1, high=MAX_LEVELSET_SUBSTEPS), 4),
+    "reinit_every": Key(integer(low=0, high=MAX_REINIT_EVERY), 10),
+    "reinit_iterations": Key(integer(low=1, high=MAX_REINIT_ITERATIONS), 10),
     "mass_properties": Key(string(MASS_METHODS), "smooth"),
     "mesh_format": Key(string(MESH_FORMATS), "obj"),
     "rigid_motion": Key(boolean(), True),
@@ -492,9 +592,18 @@ SHAPE_USES = {
 _SHAPE_COMMON = ("type", "centre", "rotation", "scale")
 
 
+# CSG shapes nest at most this deep: a real tree is a few levels, and building phi recurses once
+# per level (a file nested thousands deep would exhaust Python's recursion limit).
+MAX_SHAPE_DEPTH = 32
+
+
 def _shape_list(v, path, ctx):
     if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
         ctx.fail(path, v, f"must be an array of shape tables, got {_typename(v)}")
+    depth = path.count(".shapes")
+    if depth > MAX_SHAPE_DEPTH:
+        where = path if len(path) <= 80 else f"{path[:40]}...{path[-37:]}"
+        ctx.fail_key(where, f"CSG shapes nested too deeply ({depth} levels, at most {MAX_SHAPE_DEPTH})")
     return tuple(_shape(x, f"{path}[{i}]", ctx) for i, x in enumerate(v))
 
 
@@ -545,7 +654,7 @@ def _shape(raw, path, ctx) -> ShapeNode:
             path, raw, f'must be a table such as {{ type = "sphere", radius = 0.1 }}, got {_typename(raw)}'
         )
     if "type" not in raw:
-        ctx.fail_key(f"{path}.type", f"missing (required; one of {', '.join(SHAPE_TYPES)})")
+        _missing(raw, SHAPE, path, "type", ctx, f"required; one of {', '.join(SHAPE_TYPES)}")
     kind = SHAPE["type"].parse(raw["type"], f"{path}.type", ctx)
     if kind in SHAPES_3D and ctx.ndim != 3:
         hint = ' (use "sphere" or "box" in 2D)' if kind != "mesh" else ""
@@ -668,6 +777,7 @@ _TAU_C_IMAGE_ONLY = ("axes", "low", "high")
 # tau_c inside a protect region: far above any stress, finite so that float32 and gradients stay finite.
 PROTECTED_TAU_C = 1e30
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+MAX_IMAGE_PIXELS = 2**26  # a tau_c image map: 64 Mpixel, e.g. 8192 x 8192
 
 
 def _tau_c(v, path, ctx):
@@ -706,8 +816,20 @@ def _tau_c(v, path, ctx):
         ctx.fail(where, name, f"must be a PNG file (.png), got extension {ext!r}")
     full = _resolve_file(name, where, ctx)
     with open(full, "rb") as f:
-        if f.read(8) != _PNG_SIGNATURE:
-            ctx.fail(where, name, "is not a PNG file (its first bytes are not the PNG signature)")
+        head = f.read(24)
+    if head[:8] != _PNG_SIGNATURE:
+        ctx.fail(where, name, "is not a PNG file (its first bytes are not the PNG signature)")
+    if len(head) < 24 or head[12:16] != b"IHDR":
+        ctx.fail(where, name, "is not a valid PNG file (no IHDR header after the signature)")
+    cols, rows = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    # The header's size is checked before decoding: a small file can declare billions of pixels.
+    if not 0 < rows * cols <= MAX_IMAGE_PIXELS:
+        ctx.fail(
+            where,
+            name,
+            f"declares {cols} x {rows} pixels; a tau_c map has 1 to {MAX_IMAGE_PIXELS} pixels "
+            f"({MAX_IMAGE_PIXELS // 2**20} Mpixel)",
+        )
     axes = t["axes"] or (("x", "y") if ctx.ndim == 2 else ("x", "z"))
     idx = tuple(AXES.index(a) for a in axes)
     for i, a in enumerate(idx):
@@ -792,10 +914,10 @@ BODY_ACID = {
 }
 BUBBLES = {
     "gas": Key(string(), "gas"),
-    "capacity": Key(integer(low=1), 4096),
+    "capacity": Key(integer(low=1, high=MAX_BUBBLES), 4096),
     "gas_per_bubble": Key(POSITIVE, 1e-4),
-    "births_per_step": Key(integer(low=1), 64),
-    "seed": Key(integer(low=0), 0),
+    "births_per_step": Key(integer(low=1, high=MAX_BIRTHS), 64),
+    "seed": Key(integer(low=0), 0),  # int32, as integer() caps every key
     "rise_speed": Key(NONNEGATIVE, 0.1),
 }
 DEFAULT_TEMPERATURE = 300.0
@@ -812,7 +934,7 @@ def optional_table(spec: dict[str, Key]) -> Parser:
 
 BODY = {
     "name": Key(_body_name),
-    "cells": Key(vector(integer(low=4)), _REQUIRED),
+    "cells": Key(vector(integer(low=4, high=MAX_CELLS_PER_AXIS)), _REQUIRED),
     "spacing": Key(scalar_or_vector(POSITIVE)),
     "size": Key(vector(POSITIVE)),
     "origin": Key(vector(ANY_NUMBER)),
@@ -829,6 +951,21 @@ BODY = {
     "ground": Key(boolean(), False),
 }
 
+
+def law_table(law) -> dict[str, Key]:
+    """The ``[bodies.<name>]`` table of a registered surface law (:func:`jaxerode.laws.register`),
+    from its ``constants``: numbers within their ranges, required where a constant has no default."""
+    return {
+        key: Key(number(low=c.low, high=c.high), _REQUIRED if c.default is None else c.default)
+        for key, c in law.constants.items()
+    }
+
+
+def body_spec() -> dict[str, Key]:
+    """A ``[[bodies]]`` entry's keys: ``BODY`` and a table per registered surface law."""
+    return {**BODY, **{name: Key(optional_table(law_table(law))) for name, law in laws.REGISTRY.items()}}
+
+
 # The sections in the order they are read: the grid fixes the dimension every vector is checked
 # against, and the fields come before the sections that refer to them by name.
 TOP = {
@@ -841,7 +978,7 @@ TOP = {
     "buoyancy": Key(table(BUOYANCY), {}),
     "obstacles": Key(tables(OBSTACLE), []),
     "solids": Key(table(SOLIDS), {}),
-    "bodies": Key(tables(BODY), []),
+    "bodies": Key(lambda v, p, c: tables(body_spec())(v, p, c), []),  # with the registered laws
     "erosion": Key(optional_table(EROSION)),
     "sediment": Key(optional_table(SEDIMENT)),
     "acid": Key(optional_table(ACID)),
@@ -903,6 +1040,9 @@ class Output:
         mesh_format: 3D bodies: the format of the per-frame meshes (``obj``, ``ply``, ``stl``, ``glb``).
         mass_properties: how the per-frame body volumes and masses are summed (``smooth`` or
             ``count``, see :func:`jaxerode.bodies.mass_properties`).
+        vtk: write VTK image data per frame (``vtk/``) and the ``series.pvd`` series (ParaView).
+        video: write ``preview.gif`` of the previews at the end of the run.
+        video_fps: the GIF's frames per second.
     """
 
     preview: str | None
@@ -914,6 +1054,9 @@ class Output:
     projection: str
     mesh_format: str = "obj"
     mass_properties: str = "smooth"
+    vtk: bool = False
+    video: bool = True
+    video_fps: float = 10.0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -999,28 +1142,49 @@ def builtin_scenes() -> list[str]:
 def load_scene(path_or_name: str | os.PathLike) -> Scene:
     """Read a scene from a ``.toml`` file, or a built-in scene by name (see :func:`builtin_scenes`).
 
-    Raises :class:`SceneError` (one line, naming file, key and value) for a missing file, invalid
-    TOML or an invalid scene.
+    Raises :class:`SceneError` (one line, naming file, key and value) for a missing or unreadable
+    file, invalid TOML (nesting past Python's recursion limit and integers of more than 4300 digits
+    included) or an invalid scene.
     """
     text_path = os.fspath(path_or_name)
     if os.path.isfile(text_path):
         source = text_path
-        with open(text_path, "rb") as f:
-            data = f.read()
+        try:
+            with open(text_path, "rb") as f:
+                data = f.read()
+        except OSError as e:  # permissions, a file that vanished
+            raise SceneError(_one_line(f"{source}: cannot read ({e.strerror or e})")) from None
+        except MemoryError:
+            raise SceneError(_one_line(f"{source}: out of memory reading the file")) from None
     elif not text_path.endswith(".toml") and os.sep not in text_path and text_path in builtin_scenes():
         source = f"{text_path}.toml"
         data = (importlib.resources.files("jaxerode") / "scenes" / source).read_bytes()
     else:
         names = ", ".join(builtin_scenes())
-        raise SceneError(f"{text_path}: no such scene file or built-in scene (built-ins: {names})")
+        raise SceneError(_one_line(f"{text_path}: no such scene file or built-in scene (built-ins: {names})"))
+    raw = _read_toml(data, source)
+    base = os.path.dirname(os.path.abspath(text_path)) if source == text_path else _builtin_dir()
+    return parse_scene(raw, source=source, base_dir=base)
+
+
+def _read_toml(data: bytes, source: str) -> dict:
+    """The TOML ``data`` of ``source`` as a dict; every failure a one-line SceneError."""
     try:
-        raw = tomllib.loads(data.decode("utf-8"))
+        return tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError as e:
         raise SceneError(f"{source}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{source}: invalid TOML: {e}") from None
-    base = os.path.dirname(os.path.abspath(text_path)) if source == text_path else _builtin_dir()
-    return parse_scene(raw, source=source, base_dir=base)
+        raise SceneError(_one_line(f"{source}: invalid TOML: {e}")) from None
+    except RecursionError:  # tomllib recurses once per level of arrays and inline tables
+        raise SceneError(
+            f"{source}: invalid TOML: arrays or inline tables nested too deeply (past Python's recursion limit)"
+        ) from None
+    except ValueError as e:  # int() of more than sys.get_int_max_str_digits() digits
+        raise SceneError(
+            _one_line(f"{source}: invalid TOML: {' '.join(str(e).split(';')[0].split())}")
+        ) from None
+    except MemoryError:
+        raise SceneError(f"{source}: out of memory parsing the TOML") from None
 
 
 def _builtin_dir() -> str:
@@ -1035,21 +1199,82 @@ def builtin_description(name: str) -> str:
     return scene.get("description", "") if isinstance(scene, dict) else ""
 
 
+@dataclasses.dataclass
+class Checked:
+    """A scene dict that passed :func:`check_scene`: the parsed sections (every key of the schema,
+    defaults filled in) and what they fix, before any array is built.
+
+    Attributes:
+        ctx: the reading context (file name, dimension, field names, files read).
+        top: the parsed sections by name (``top["time"]["frames"]``, ...).
+        grid: the fluid grid.
+        scalars: the fields' :class:`~jaxerode.world.ScalarField` entries.
+        buoyancy: the ``[buoyancy]`` settings, defaults resolved.
+        obstacles: the obstacles at rest.
+        output: the output settings.
+        memory: the estimated peak bytes (see :func:`estimate_memory`).
+    """
+
+    ctx: _Ctx
+    top: dict
+    grid: Grid
+    scalars: tuple
+    buoyancy: dict
+    obstacles: tuple
+    output: Output
+    memory: int
+
+
+def check_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Checked:
+    """Validate a scene dict (parsed TOML) without building any array: the schema (keys, types,
+    ranges, names), the time resolution in float32 (:func:`check_time`), the preview's size and the
+    memory the scene needs (:func:`estimate_memory` against :func:`memory_limit`). Cheap whatever
+    the sizes the scene asks for. Raises :class:`SceneError`; :func:`parse_scene` goes on to build.
+    """
+    ctx = _context(source, base_dir)
+    return _guarded(ctx, lambda: _check(raw, ctx))
+
+
 def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:
     """Validate a scene given as a dict (parsed TOML) and build its Config, State and Params.
 
     ``source`` names the scene in error messages. Files the scene names (meshes, densities) are
     looked up relative to ``base_dir``: by default the folder of ``source`` when it is a file, else
-    the working directory. Raises :class:`SceneError`.
+    the working directory. Everything :func:`check_scene` checks is checked before any array is
+    built. Raises :class:`SceneError`.
     """
+    ctx = _context(source, base_dir)
+    return _guarded(ctx, lambda: _build(raw, _check(raw, ctx)))
+
+
+def _context(source, base_dir) -> _Ctx:
     if base_dir is None:
         base_dir = os.path.dirname(os.path.abspath(source)) if os.path.isfile(source) else os.getcwd()
-    ctx = _Ctx(source, base_dir=os.fspath(base_dir))
+    return _Ctx(source, base_dir=os.fspath(base_dir))
+
+
+def _guarded(ctx: _Ctx, work):
+    """``work()``, with the failures no parser reports turned into a one-line SceneError naming
+    the key being read: nesting past the recursion limit, and running out of memory."""
+    try:
+        return work()
+    except RecursionError:
+        where = f"{ctx.where}: " if ctx.where else ""
+        raise SceneError(
+            _one_line(f"{ctx.source}: {where}nested too deeply (past Python's recursion limit)")
+        ) from None
+    except MemoryError:
+        where = f"{ctx.where}: " if ctx.where else ""
+        raise SceneError(_one_line(f"{ctx.source}: {where}out of memory while loading the scene")) from None
+
+
+def _check(raw, ctx: _Ctx) -> Checked:
+    source = ctx.source
     if not isinstance(raw, dict):
         raise SceneError(f"{source}: a scene must be a table of sections, got {_typename(raw)}")
     for k, v in raw.items():
         if k not in TOP:
-            ctx.fail(k, v, f"unknown section{_suggest(k, TOP)} (known: {', '.join(TOP)})")
+            ctx.fail(_key_text(k), v, f"unknown section{_suggest(str(k), TOP)} (known: {', '.join(TOP)})")
     # The grid's shape first: it fixes the dimension every vector is checked against.
     raw_grid = raw.get("grid")
     if raw_grid is None:
@@ -1057,7 +1282,7 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
     if not isinstance(raw_grid, dict):
         ctx.fail("grid", raw_grid, f"must be a table, got {_typename(raw_grid)}")
     if "shape" not in raw_grid:
-        ctx.fail_key("grid.shape", "missing (required)")
+        _missing(raw_grid, GRID, "grid", "shape", ctx)
     shape = GRID["shape"].parse(raw_grid["shape"], "grid.shape", ctx)
     if len(shape) not in (2, 3):
         ctx.fail("grid.shape", list(shape), f"must have 2 or 3 entries (a 2D or 3D grid), got {len(shape)}")
@@ -1067,6 +1292,7 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
     for k, key in TOP.items():
         if k not in raw and key.default is _REQUIRED:
             ctx.fail_key(k, "missing (required)")
+        ctx.where = k
         top[k] = key.parse(raw.get(k, key.default), k, ctx)
         if k == "fields":
             names = [f["name"] for f in top[k]]
@@ -1075,13 +1301,12 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
                     first = names.index(name)
                     ctx.fail(f"fields[{i}].name", name, f"duplicate field name (also fields[{first}])")
             ctx.fields = tuple(names)
-    fields, grid_t = top["fields"], top["grid"]
+    ctx.where = ""
+    fields, time = top["fields"], top["time"]
 
     sides = top["boundaries"]
     periodic = tuple(sides[a][0].kind == "periodic" for a in range(ctx.ndim))
-    grid = _grid(grid_t, shape, periodic, ctx)
-    time = top["time"]
-    fluid = top["fluid"]
+    grid = _grid(top["grid"], shape, periodic, ctx)
     buoy = _buoyancy(top["buoyancy"], ctx)
     scalars = []
     for i, f in enumerate(fields):
@@ -1092,24 +1317,35 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
             ScalarField(f["name"], diffuse=diffuse, advect=f["advect"], conservative=f["conservative"])
         )
     obstacles = tuple(_obstacle(ob, f"obstacles[{i}]", ctx) for i, ob in enumerate(top["obstacles"]))
+    output = _output(
+        top["output"], grid, list(ctx.fields), ctx, bodies=bool(top["bodies"]), solids=top["solids"]
+    )
+    if time["max_cfl"] < time["cfl"]:
+        ctx.fail("time.max_cfl", time["max_cfl"], f"must be >= time.cfl = {time['cfl']:g}")
+    check_time(source, time["frames"], time["frame_dt"], time["dt"], time["max_substeps"])
+    memory = _check_memory(top, grid, ctx)
+    return Checked(ctx, top, grid, tuple(scalars), buoy, obstacles, output, memory)
+
+
+def _build(raw, checked: Checked) -> Scene:
+    ctx, top, grid = checked.ctx, checked.top, checked.grid
+    source = ctx.source
+    fields, time, fluid, buoy = top["fields"], top["time"], top["fluid"], checked.buoyancy
     built = _build_bodies(top["solids"], top["bodies"], raw, grid, ctx)
+    ctx.where = ""
     erosion = _erosion(top["erosion"], built, raw, ctx)
     sediment, sediment_params = _sediment(top["sediment"], built, raw, ctx)
     acid, acid_params, bubbles, bubble_params = _acid(
         top["acid"], top["bubbles"], top["bodies"], built, raw, ctx
     )
-    output = _output(top["output"], grid, names, ctx, bodies=bool(built.info), solids=top["solids"])
-
-    if time["max_cfl"] < time["cfl"]:
-        ctx.fail("time.max_cfl", time["max_cfl"], f"must be >= time.cfl = {time['cfl']:g}")
     pressure = PressureConfig(**fluid["pressure"])
     nu = fluid["viscosity"]
     try:
         config = Config(
             grid,
-            boundaries=sides,
-            scalars=tuple(scalars),
-            obstacles=obstacles,
+            boundaries=top["boundaries"],
+            scalars=checked.scalars,
+            obstacles=checked.obstacles,
             advection=fluid["advection"],
             interpolation=INTERPOLATION[fluid["interpolation"]],
             viscosity=nu > 0,
@@ -1126,13 +1362,15 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
             sediment=sediment,
             acid=acid,
             bubbles=bubbles,
+            laws=built.laws,
         )
     except ValueError as e:  # the checks above should catch everything first; never show a traceback
-        raise SceneError(f"{source}: {e}") from None
+        raise SceneError(_one_line(f"{source}: {e}")) from None
 
     gravity = fluid["gravity"]
     if gravity is None:
         gravity = (0.0, -9.81) + (0.0,) * (ctx.ndim - 2)
+    ctx.where = "grid.shape"  # what sizes the arrays built from here on
     params = make_params(
         config,
         gravity=gravity,
@@ -1147,6 +1385,7 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         **({} if erosion is None else {"erosion": built.erosion}),
         **({} if sediment is None else {"sediment": sediment_params}),
         **({} if acid is None else {"acid": acid_params}),
+        **({"laws": built.law_params} if built.laws else {}),
         **bubble_params,
     )
     u0 = None
@@ -1158,6 +1397,7 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         scalars={f["name"]: _initial_field(f, f"fields[{i}]", grid, ctx) for i, f in enumerate(fields)},
         bodies=built.stack,
     )
+    ctx.where = ""
 
     dt = time["dt"]
     if dt is not None:
@@ -1178,10 +1418,168 @@ def parse_scene(raw: dict, source: str = "<string>", base_dir: str | os.PathLike
         dt=dt,
         max_cfl=time["max_cfl"],
         max_substeps=time["max_substeps"],
-        output=output,
+        output=checked.output,
         fingerprint=_fingerprint(raw, ctx.files),
         bodies=built.info,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Limits that need more than one key: the time resolution, the memory.
+
+
+def check_time(source: str, frames: int, frame_dt: float, dt: float | None = None, max_substeps: int = 1000):
+    """Raise :class:`SceneError` unless ``frames`` frames of ``frame_dt`` seconds, in steps of the
+    fixed ``dt`` (s) or adaptive steps of at most ``frame_dt``, can be told apart in float32 (the
+    precision ``jaxerode run`` uses; float64 runs resolve strictly more): the run's end time
+    ``frames * frame_dt`` is finite, the step is at least float32's smallest normal number
+    (1.18e-38 s), and at the last frame's start ``t = (frames - 1) * frame_dt`` the sum ``t + dt``
+    is off by less than half a step (else ``t + dt == t`` and the run stands still); and the run's
+    steps, ``frames * frame_dt / dt`` with a fixed ``dt``, else at most ``frames * max_substeps``,
+    fit the int32 step counter."""
+    ctx = _Ctx(source)
+    end = frames * frame_dt
+    if not end <= FLOAT32_MAX:
+        ctx.fail(
+            "time.frame_dt",
+            frame_dt,
+            f"time.frames x time.frame_dt = {end:.3g} s is out of float32's range (at most {FLOAT32_MAX:.3g})",
+        )
+    key, step = ("time.dt", dt) if dt is not None else ("time.frame_dt", frame_dt)
+    if step < FLOAT32_TINY:
+        ctx.fail(
+            key,
+            step,
+            f"is below float32's smallest normal number ({FLOAT32_TINY:.3g}), the time precision of jaxerode run",
+        )
+    # The run's steps, counted in int32: exactly frames * frame_dt / dt with a fixed dt, at most
+    # frames * max_substeps with adaptive ones (a frame that needs more stops the run).
+    if dt is not None:
+        steps = frames * (frame_dt / dt)
+        if not steps <= INT32_MAX:
+            ctx.fail(
+                "time.dt",
+                dt,
+                f"makes time.frames x time.frame_dt / time.dt = {steps:.6g} steps, over the int32 step "
+                f"counter's {INT32_MAX}",
+            )
+    elif frames * max_substeps > INT32_MAX:
+        ctx.fail(
+            "time.max_substeps",
+            max_substeps,
+            f"time.frames x time.max_substeps = {frames * max_substeps} steps could overflow the int32 step "
+            f"counter (at most {INT32_MAX})",
+        )
+    t = np.float32((frames - 1) * frame_dt)
+    with np.errstate(over="ignore"):
+        moved = float(np.float32(t + np.float32(step))) - float(t)
+    if abs(moved - step) > 0.5 * step:
+        ulp = float(np.spacing(t))
+        ctx.fail(
+            key,
+            step,
+            f"is below float32 resolution at the last frame's start t = {float(t):.6g} s (t + step moves t by "
+            f"{moved:.3g} s; float32 numbers there are {ulp:.3g} s apart, and jaxerode run keeps time in "
+            "float32): raise it or lower time.frames",
+        )
+
+
+# Device memory per value of the scene's own arrays (State and Params), as a factor: XLA's memory
+# analysis of one compiled step (jaxerode.timestep.advance, float32, CPU) measured 9.0 (plume),
+# 9.4 (plume3d), 9.5 (dissolve), 9.0 (rock3d) and 11.3 (examples/tablet) times those arrays for
+# arguments + outputs + temporaries; 12 leaves room for the host's copy of a frame.
+WORKSPACE_FACTOR = 12
+
+
+def estimate_memory(
+    grid_shape, n_fields: int, body_cells: int = 0, body_arrays: int = 2, bubbles: int = 0, itemsize: int = 4
+) -> tuple[int, int]:
+    """Estimated peak bytes of a run: ``(fluid, bodies)``. The fluid's arrays per cell are the
+    velocity (one per axis), the pressure and its mask, and each field with its source; the body
+    stack has ``body_cells`` cells (capacity x cells per slot) of ``body_arrays`` arrays (phi and
+    density, and tau_c with erosion); bubbles add ``ndim + 2`` values each. Every value is
+    ``itemsize`` bytes (4 in float32, 8 with x64) times ``WORKSPACE_FACTOR`` for the solver's
+    workspace. Within a factor of about 1.5 of what XLA allocates (see ``WORKSPACE_FACTOR``)."""
+    ndim = len(grid_shape)
+    fluid_values = math.prod(grid_shape) * (ndim + 2 + 2 * n_fields) + bubbles * (ndim + 2)
+    scale = itemsize * WORKSPACE_FACTOR
+    return fluid_values * scale, body_cells * body_arrays * scale
+
+
+MEMORY_ENV = "JAXERODE_MAX_MEMORY_GB"
+
+
+def memory_limit() -> tuple[float | None, str]:
+    """The most bytes a scene may need, and where that limit comes from: ``$JAXERODE_MAX_MEMORY_GB``
+    (GiB; ``inf`` for none), else the machine's physical memory; ``(None, ...)`` where neither is
+    known. Raises ``ValueError`` for a setting that is not a positive number."""
+    text = os.environ.get(MEMORY_ENV, "").strip()
+    if text:
+        try:
+            gib = float(text)
+        except ValueError:
+            gib = float("nan")
+        if not gib > 0:
+            raise ValueError(f"{MEMORY_ENV} = {text!r}: must be a positive number of GiB (or inf)")
+        return gib * 2**30, f"{MEMORY_ENV} = {text}"
+    try:
+        return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")), (
+            f"the machine's memory; set {MEMORY_ENV} to change it"
+        )
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows) or no such name
+        return None, "unknown"
+
+
+def _check_memory(top, grid: Grid, ctx: _Ctx) -> int:
+    """Refuse a scene whose memory estimate exceeds the limit, or one of whose arrays would have
+    more than 2**31 - 1 entries (XLA indexes in int32), naming ``grid.shape`` or the largest body's
+    ``cells`` (``solids.capacity`` when that is what grew the stack)."""
+    bodies, nd = top["bodies"], grid.ndim
+    n_bodies = len(bodies)
+    capacity = max(top["solids"]["capacity"] or n_bodies, n_bodies)
+    slot = tuple(max(b["cells"][a] for b in bodies) for a in range(nd)) if bodies else ()
+    body_cells = capacity * math.prod(slot) if bodies else 0
+    eroding = any(b["erosion"] is not None for b in bodies)
+    bubbles = top["bubbles"]["capacity"] if top["bubbles"] is not None else 0
+    itemsize = np.dtype(jnp.result_type(float)).itemsize
+    fluid, body = estimate_memory(grid.shape, len(top["fields"]), body_cells, 2 + eroding, bubbles, itemsize)
+    big = max(range(n_bodies), key=lambda i: math.prod(bodies[i]["cells"])) if bodies else None
+    if body > fluid:
+        if top["solids"]["capacity"] is not None and capacity > n_bodies:
+            key, value = "solids.capacity", capacity
+        else:
+            key, value = f"bodies[{big}].cells", list(bodies[big]["cells"])
+    else:
+        key, value = "grid.shape", list(grid.shape)
+    try:
+        limit, why = memory_limit()
+    except ValueError as e:
+        raise SceneError(_one_line(f"{ctx.source}: {e}")) from None
+    need = fluid + body
+    if limit is not None and need > limit:
+        parts = f"{math.prod(grid.shape)} fluid cells x {nd + 2 + 2 * len(top['fields'])} arrays"
+        if body_cells:
+            parts += f" + {body_cells} body cells x {2 + eroding} arrays"
+        ctx.fail(
+            key,
+            value,
+            f"needs about {need / 2**30:.3g} GiB ({parts}, x {itemsize} bytes x {WORKSPACE_FACTOR} for the "
+            f"solver's workspace), over the limit of {limit / 2**30:.3g} GiB ({why})",
+        )
+    faces = max(math.prod(grid.face_shape(a)) for a in range(nd))
+    if faces > INT32_MAX:
+        ctx.fail(
+            "grid.shape",
+            list(grid.shape),
+            f"has {faces} velocity faces along one axis, over {INT32_MAX} (int32 indexing)",
+        )
+    if body_cells * nd > INT32_MAX:
+        ctx.fail(
+            key,
+            value,
+            f"makes a body stack of {body_cells} cells x {nd} axes, over {INT32_MAX} (int32 indexing)",
+        )
+    return need
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1197,7 +1595,22 @@ def _grid(t, shape, periodic, ctx) -> Grid:
         spacing = t["spacing"]
     else:
         ctx.fail_key("grid", "needs grid.size (the domain extent) or grid.spacing (the cell size)")
+    _check_spacing(spacing, "grid.size" if t["size"] is not None else "grid.spacing", t, ctx)
     return Grid(shape, spacing, t["origin"], periodic)
+
+
+def _check_spacing(spacing, key, t, ctx):
+    """A cell size must be a normal float32 number (1.18e-38 or more): a smaller one is 0 or
+    imprecise in float32, and 1 / h overflows."""
+    for a, h in enumerate(spacing):
+        if not h >= FLOAT32_TINY:
+            given = t[key.rsplit(".", 1)[1]]
+            ctx.fail(
+                key,
+                list(given),
+                f"gives a cell size of {h:.3g} along {'xyz'[a]}, below float32's smallest normal number "
+                f"({FLOAT32_TINY:.3g})",
+            )
 
 
 def _boundaries(raw, ctx) -> bc.Boundaries:
@@ -1209,7 +1622,7 @@ def _boundaries(raw, ctx) -> bc.Boundaries:
         if k not in allowed:
             extra = " (the grid is 2D)" if k in SIDE_NAMES else ""
             known = ", ".join(allowed)
-            ctx.fail(f"boundaries.{k}", v, f"unknown key{extra}{_suggest(k, allowed)} (known: {known})")
+            ctx.fail(_join("boundaries", k), v, f"unknown key{extra}{_suggest(k, allowed)} (known: {known})")
     sides = []
     for a in range(nd):
         pair = []
@@ -1237,7 +1650,7 @@ def _boundaries(raw, ctx) -> bc.Boundaries:
             for name, value in t["values"].items():
                 if name not in ctx.fields:
                     ctx.fail(
-                        f"{path}.values.{name}",
+                        _join(f"{path}.values", name),
                         value,
                         f"unknown field{_suggest(name, ctx.fields)} "
                         f"(fields: {', '.join(ctx.fields) or 'none'})",
@@ -1355,6 +1768,15 @@ def _output(t, grid: Grid, names, ctx, bodies: bool = False, solids=None) -> Out
         ctx.fail("output.preview_range", list(rng), "needs low < high")
     cmap = t["colormap"] or ("coolwarm" if preview in ("pressure", "vorticity") else "inferno")
     scale = t["preview_scale"] or max(1, 512 // max(grid.shape[:2]))
+    width, height = grid.shape[0] * scale, grid.shape[1] * scale
+    if scale > 1 and max(width, height) > MAX_PREVIEW_SIDE:
+        ctx.fail(
+            "output.preview_scale",
+            scale,
+            f"makes a {width} x {height} pixel preview ({grid.shape[0]} x {grid.shape[1]} cells x {scale}); "
+            f"at most {MAX_PREVIEW_SIDE} pixels per side: use at most "
+            f"{max(1, MAX_PREVIEW_SIDE // max(grid.shape[:2]))}",
+        )
     solids = solids or {}
     return Output(
         preview,
@@ -1366,6 +1788,9 @@ def _output(t, grid: Grid, names, ctx, bodies: bool = False, solids=None) -> Out
         t["projection"],
         mesh_format=solids.get("mesh_format") or "obj",
         mass_properties=solids.get("mass_properties") or "smooth",
+        vtk=t["vtk"],
+        video=t["video"],
+        video_fps=t["video_fps"],
     )
 
 
@@ -1386,6 +1811,7 @@ class BodyInfo:
         erodes: whether it has an ``erosion`` table (paper 5.1).
         ground: whether it catches sediment (``ground = true``, paper 5.2).
         reacts: whether it has an ``acid`` table (paper 5.3).
+        laws: the registered surface laws whose tables it has (:mod:`jaxerode.laws`).
     """
 
     name: str
@@ -1396,6 +1822,7 @@ class BodyInfo:
     erodes: bool = False
     ground: bool = False
     reacts: bool = False
+    laws: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1405,6 +1832,8 @@ class _BuiltBodies:
     speed: np.ndarray | None = None
     info: tuple[BodyInfo, ...] = ()
     erosion: dict | None = None  # make_params(erosion=...) arguments, when a body erodes
+    laws: tuple = ()  # the registered laws some body has (instances, for Config.laws)
+    law_params: dict = dataclasses.field(default_factory=dict)  # make_params(laws=...)
 
 
 def _rotation_np(rotation, ndim) -> np.ndarray:
@@ -1696,11 +2125,18 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
         "a": np.ones(capacity),
         "tau_c": np.zeros((capacity,) + shape),
     }
+    # Registered laws: per constant one value per slot; a body without the law's table gets the
+    # constant's ``off`` value, at which the law does nothing there.
+    used = [name for name in laws.REGISTRY if any(b.get(name) is not None for b in bodies_t)]
+    law_params = {
+        name: {k: np.full(capacity, c.off) for k, c in laws.REGISTRY[name].constants.items()} for name in used
+    }
     info = []
     dom_lo = np.asarray(grid.origin)
     dom_hi = dom_lo + np.asarray(grid.size)
     for i, b in enumerate(bodies_t):
         path = f"bodies[{i}]"
+        ctx.where = path  # for an error no check reports (running out of memory)
         cells = b["cells"]
         if b["size"] is not None and b["spacing"] is not None:
             ctx.fail(
@@ -1714,6 +2150,7 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
             ctx.fail_key(
                 path, "needs spacing (the body's cell size, local length) or size (its grid's extent)"
             )
+        _check_spacing(spacing, f"{path}.size" if b["size"] is not None else f"{path}.spacing", b, ctx)
         origin = b["origin"] or tuple(-0.5 * c * h for c, h in zip(cells, spacing))
         zero_w = 0.0 if nd == 2 else (0.0, 0.0, 0.0)
         rotation = b["rotation"] if b["rotation"] is not None else zero_w
@@ -1767,6 +2204,9 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
             for key in ("k", "K", "m", "a"):
                 erosion[key][slot] = law[key]
             erosion["tau_c"][slot] = _tau_c_map(law, body_grid, shape, f"{path}.erosion", ctx)
+        for name in used:
+            for key, value in (b[name] or {}).items():
+                law_params[name][key][slot] = value
         info.append(
             BodyInfo(
                 names[i],
@@ -1777,10 +2217,19 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
                 b["erosion"] is not None,
                 b["ground"],
                 b["acid"] is not None,
+                tuple(name for name in used if b[name] is not None),
             )
         )
     eroding = any(b.erodes for b in info)
-    return _BuiltBodies(settings, stack, speed, tuple(info), erosion if eroding else None)
+    return _BuiltBodies(
+        settings,
+        stack,
+        speed,
+        tuple(info),
+        erosion if eroding else None,
+        tuple(laws.REGISTRY[name]() for name in used),
+        law_params,
+    )
 
 
 def _pad_edge(values: np.ndarray, shape) -> np.ndarray:
@@ -2013,9 +2462,11 @@ def _acid(t, bubbles_t, bodies_t, built: _BuiltBodies, raw, ctx):
 
     field("acid.reaction.acid", r["acid"])
     for name in r["products"]:
-        field(f"acid.reaction.products.{name}", name)
+        field(_join("acid.reaction.products", name), name)
         if name == r["acid"]:
-            ctx.fail(f"acid.reaction.products.{name}", r["products"][name], "the acid cannot be a product")
+            ctx.fail(
+                _join("acid.reaction.products", name), r["products"][name], "the acid cannot be a product"
+            )
     if r["temperature"] is not None:
         field("acid.reaction.temperature", r["temperature"])
         if r["temperature"] == r["acid"] or r["temperature"] in r["products"]:
@@ -2069,56 +2520,6 @@ def _acid(t, bubbles_t, bodies_t, built: _BuiltBodies, raw, ctx):
         seed=bubbles_t["seed"],
     )
     return config, params, bubbles, {"bubble_rise_speed": bubbles_t["rise_speed"]}
-
-
-def check_fixed_dt(
-    source: str,
-    dt: float,
-    frame_dt: float,
-    config: Config,
-    state: State,
-    params: Params | None = None,
-    bodies: tuple[BodyInfo, ...] = (),
-) -> None:
-    """Raise :class:`SceneError` (naming ``time.dt``) unless the fixed step ``dt`` (s) divides
-    ``frame_dt`` (s) and meets ``dt * speed / min_spacing <= cfl`` for the speeds known in ``state``
-    and the scene (velocity, inflows, moving walls, obstacles, bodies' rigid motion), and, given
-    ``params`` with moving body surfaces, the level-set bound ``dt * |speed| * sum(1 / h) /
-    solids.max_substeps <= solids.cfl`` of every body (``bodies`` names them)."""
-    ctx = _Ctx(source)
-
-    n = round(frame_dt / dt)
-    if n < 1 or abs(n * dt - frame_dt) > 1e-6 * frame_dt:
-        ctx.fail(
-            "time.dt",
-            dt,
-            f"must divide time.frame_dt = {frame_dt:g} a whole number of times "
-            f"(frame_dt / dt = {frame_dt / dt:.6g})",
-        )
-    speed = speed_bound(config, state, params)
-    h = config.grid.min_spacing
-    c = dt * speed / h
-    if c > config.cfl:
-        ctx.fail(
-            "time.dt",
-            dt,
-            f"CFL number dt * {speed:g} (max speed) / {h:g} (min spacing) = {c:.3g} "
-            f"exceeds time.cfl = {config.cfl:g}",
-        )
-    settings = config.bodies
-    if params is None or settings is None or not settings.move_surfaces:
-        return
-    rates = levelset_rates(config, params, state)
-    for b in bodies or [BodyInfo(f"slot {i}", i, f"slot {i}", (), 0.0) for i in range(len(rates))]:
-        c = dt * rates[b.slot] / settings.max_substeps
-        if c > settings.cfl:
-            ctx.fail(
-                "time.dt",
-                dt,
-                f"body {b.name!r} ({b.path}.speed = {float(params.body_speed[b.slot]):g}) needs level-set CFL "
-                f"number dt * |speed| * sum(1/h) / solids.max_substeps = {c:.3g}, over solids.cfl = "
-                f"{settings.cfl:g}; lower time.dt or the speed, or raise solids.max_substeps",
-            )
 
 
 def _fingerprint(raw: dict, files=()) -> str:

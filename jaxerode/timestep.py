@@ -24,9 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from . import levelset, world
-from .phenomena import acid as acid_law
-from .phenomena import erosion as erosion_law
+from . import laws, levelset, world
+from .errors import SceneError
 from .phenomena import sediment as sediment_law
 
 
@@ -86,37 +85,33 @@ def speed_bound(
 
 
 def _phenomena(config: world.Config) -> bool:
-    """Whether a phenomenon (erosion, deposition, acid) sets surface speeds from the flow."""
-    sed = config.sediment
-    return config.erosion is not None or (sed is not None and bool(sed.ground)) or config.acid is not None
+    """Whether a surface law other than the bodies' own constant speeds acts (erosion,
+    deposition, acid, a registered law): the surface speeds then come from the state."""
+    return any(not isinstance(law, laws.SetSpeed) for law in laws.surface_laws(config) if _acts(law))
+
+
+def _acts(law) -> bool:
+    """Whether a law moves surfaces at all (deposition without ground bodies only exchanges)."""
+    return not (isinstance(law, laws.Deposition) and not law.config.ground)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def _surface_motion(state, params, config):
     """Per slot, the level-set rate ``max over cells of sum_a (|s| + |v_a|) / h_a`` (1/time, local
     units) and the fastest surface speed ``max |s| + |v|`` (world length/time) of the normal speed
-    ``s`` (the body's own plus erosion's) and the deposition velocity ``v``, evaluated on ``state``
-    as the step evaluates them."""
+    ``s`` and the surface velocity ``v`` that every surface law (:func:`jaxerode.laws.bound_motion`)
+    gives on ``state``, as the step evaluates them."""
     bodies = state.bodies
     d, dtype = config.grid.ndim, bodies.phi.dtype
     pad = (1,) * d
-    speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + pad), bodies.phi.shape)
-    if config.erosion is not None:
-        speed = speed + erosion_law.erosion_speed(
-            bodies, state.u, config.grid, config.boundaries, params.erosion, config.erosion
-        )
-    if config.acid is not None:
-        # the reaction's own split step, counted with the flow's: a bound on both
-        speed = speed + acid_law.surface_speed(bodies, state.scalars, config.grid, params.acid, config.acid)
+    surface = laws.Surface(bodies, state.u, state.scalars, params, config, state.dt, state.bubbles)
+    speed, vel = laws.bound_motion(surface)
+    speed = jnp.zeros(bodies.phi.shape, dtype) if speed is None else jnp.broadcast_to(speed, bodies.phi.shape)
     live = bodies.active.reshape((-1,) + pad)
     speed = jnp.where(live, speed, 0.0)
     scale = bodies.frame.scale.reshape((-1,) + pad)
     top = jnp.abs(speed)
-    sed = config.sediment
-    if sed is not None and sed.ground:
-        vel = sediment_law.deposition_velocity(
-            bodies, state.scalars[sed.field], params.gravity, config.grid, params.sediment, sed
-        )
+    if vel is not None:
         vel = jnp.where(live[:, None], vel, 0.0)
         top = top + jnp.sqrt(jnp.sum(vel * vel, axis=1))
         rates = jax.vmap(lambda s, v, h: levelset.cfl_rate(h, s, v, dtype))(
@@ -230,6 +225,56 @@ def advance(state, params, n, limit, config):
 
     zero, none = jnp.zeros((), state.cfl.dtype), jnp.asarray(-1, jnp.int32)
     return jax.lax.fori_loop(0, n, body, (state, zero, none, zero, none))
+
+
+def check_fixed_dt(
+    source: str,
+    dt: float,
+    frame_dt: float,
+    config: world.Config,
+    state: world.State,
+    params: world.Params | None = None,
+    bodies: tuple = (),
+) -> None:
+    """Raise :class:`SceneError` (naming ``time.dt``) unless the fixed step ``dt`` (s) divides
+    ``frame_dt`` (s) and meets ``dt * speed / min_spacing <= cfl`` for the speeds known in ``state``
+    and the scene (velocity, inflows, moving walls, obstacles, bodies' rigid motion), and, given
+    ``params`` with moving body surfaces, the level-set bound ``dt * |speed| * sum(1 / h) /
+    solids.max_substeps <= solids.cfl`` of every body (``bodies``, the scene's
+    :class:`~jaxerode.scene.BodyInfo`, names them)."""
+
+    def fail(message):
+        raise SceneError(f"{source}: time.dt = {float(dt)!r}: {message}")
+
+    n = round(frame_dt / dt)
+    if n < 1 or abs(n * dt - frame_dt) > 1e-6 * frame_dt:
+        fail(
+            f"must divide time.frame_dt = {frame_dt:g} a whole number of times "
+            f"(frame_dt / dt = {frame_dt / dt:.6g})",
+        )
+    speed = speed_bound(config, state, params)
+    h = config.grid.min_spacing
+    c = dt * speed / h
+    if c > config.cfl:
+        fail(
+            f"CFL number dt * {speed:g} (max speed) / {h:g} (min spacing) = {c:.3g} "
+            f"exceeds time.cfl = {config.cfl:g}",
+        )
+    settings = config.bodies
+    if params is None or settings is None or not settings.move_surfaces:
+        return
+    rates = levelset_rates(config, params, state)
+    named = [(b.name, b.slot, b.path) for b in bodies] or [
+        (f"slot {i}", i, f"slot {i}") for i in range(len(rates))
+    ]
+    for name, slot, path in named:
+        c = dt * rates[slot] / settings.max_substeps
+        if c > settings.cfl:
+            fail(
+                f"body {name!r} ({path}.speed = {float(params.body_speed[slot]):g}) needs level-set CFL "
+                f"number dt * |speed| * sum(1/h) / solids.max_substeps = {c:.3g}, over solids.cfl = "
+                f"{settings.cfl:g}; lower time.dt or the speed, or raise solids.max_substeps",
+            )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from jaxtyping import Array, Float, Int
 
 from . import bodies as solid
 from . import boundary as bc
+from . import laws as laws_mod
 from .diffusion import diffuse_scalar, diffuse_velocity
 from .fluid.advect import SCHEMES, advect_cells, advect_conservative, advect_faces
 from .fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
@@ -83,6 +84,8 @@ class Config:
         sediment: sedimentation settings (paper 5.2; constants in ``Params.sediment``), or None.
         acid: strong-acid reaction settings (paper 5.3; needs bodies; constants in ``Params.acid``).
         bubbles: passive bubbles born from the reaction's gas (paper 7; needs acid), or None.
+        laws: registered surface laws beyond the built-in ones (:mod:`jaxerode.laws`; needs
+            bodies; constants in ``Params.laws``).
     """
 
     grid: Grid
@@ -106,6 +109,7 @@ class Config:
     sediment: sediment_law.SedimentConfig | None = None
     acid: acid_law.AcidConfig | None = None
     bubbles: bubble_law.BubbleConfig | None = None
+    laws: tuple = ()
 
     def __post_init__(self):
         g = self.grid
@@ -165,6 +169,12 @@ class Config:
                 raise ValueError(
                     f"Config.bubbles.gas is {self.bubbles.gas!r}, but the reaction's products are {products}"
                 )
+        object.__setattr__(self, "laws", tuple(self.laws))
+        if self.laws and self.bodies is None:
+            raise ValueError("Config.laws needs Config.bodies (surface laws act on the bodies' surfaces)")
+        names = [law.name for law in self.laws]
+        if len(set(names)) != len(names):
+            raise ValueError(f"Config.laws: each law once, got {names}")
         if self.erosion is not None and self.bodies is None:
             raise ValueError("Config.erosion needs Config.bodies (erosion acts on the bodies' surfaces)")
         if self.bodies is not None and len(self.bodies.shape) != g.ndim:
@@ -178,14 +188,15 @@ class Config:
 
     @property
     def moves_surfaces_by_flow(self) -> bool:
-        """Whether a body speed, erosion or deposition moves the bodies' level sets."""
-        deposits = self.sediment is not None and bool(self.sediment.ground)
-        return self.bodies is not None and (self.bodies.move_surfaces or self.erosion is not None or deposits)
+        """Whether a body speed, erosion, deposition or a registered law moves the bodies' level
+        sets in the step's summed motion (:func:`jaxerode.laws.flow_moves`)."""
+        return laws_mod.flow_moves(self)
 
     @property
     def moves_surfaces(self) -> bool:
-        """Whether the step moves the bodies' level sets (a normal speed or a phenomenon acts)."""
-        return self.moves_surfaces_by_flow or (self.bodies is not None and self.acid is not None)
+        """Whether the step moves the bodies' level sets (any surface law acts)."""
+        split = self.acid is not None or any(law.split for law in self.laws)
+        return self.moves_surfaces_by_flow or (self.bodies is not None and split)
 
     @property
     def solids_change(self) -> bool:
@@ -213,6 +224,8 @@ class Params(eqx.Module):
         sediment: the settling constants (paper 5.2), when ``Config.sediment``.
         acid: the reaction constants (paper 5.3), when ``Config.acid``.
         bubble_rise_speed: rise velocity of bubbles relative to the fluid (length/time).
+        laws: the constants of the registered surface laws (``Config.laws``), by law name and
+            constant: ``(capacity,)`` arrays in the law's units.
     """
 
     gravity: Float[Array, " d"]
@@ -228,6 +241,7 @@ class Params(eqx.Module):
     sediment: sediment_law.SedimentParams | None = None
     acid: acid_law.AcidParams | None = None
     bubble_rise_speed: Float[Array, ""] | None = None
+    laws: dict[str, dict[str, Float[Array, " b"]]] = dataclasses.field(default_factory=dict)
 
 
 class State(eqx.Module):
@@ -243,6 +257,8 @@ class State(eqx.Module):
         diffusion_iterations, diffusion_residual: the largest iteration count and relative residual
             of the last step's implicit viscosity and diffusion solves (0 when there are none).
         cfl: ``max|u| dt / dx`` of the last step's velocity.
+        unconverged: how many steps so far had a pressure solve (entry 0) or a viscosity or
+            diffusion solve (entry 1) that stopped at its iteration cap short of its tolerance.
         nan_step: per field (``"velocity"``, ``"pressure"``, then each scalar, then ``"bodies"``
             when there are bodies) the first step at which it held a NaN or infinity, or -1.
         bodies: the solid bodies (level sets, densities, frames), or None.
@@ -263,6 +279,7 @@ class State(eqx.Module):
     diffusion_residual: Float[Array, ""]
     cfl: Float[Array, ""]
     nan_step: Int[Array, " f"]
+    unconverged: Int[Array, " 2"]
     bodies: solid.Bodies | None = None
     levelset_cfl: Float[Array, ""] | None = None
     bubbles: bubble_law.Bubbles | None = None
@@ -306,6 +323,7 @@ def make_params(config: Config, **values) -> Params:
             sediment = sediment_law.make_params(dtype=dtype, **(sediment or {}))
     elif sediment is not None:
         raise ValueError("make_params: sediment needs Config.sediment")
+    laws = _law_params(config, values.pop("laws", None), dtype)
     acid = values.pop("acid", None)
     if config.acid is not None:
         if not isinstance(acid, acid_law.AcidParams):
@@ -339,7 +357,32 @@ def make_params(config: Config, **values) -> Params:
         defaults["body_speed"] = jnp.broadcast_to(defaults["body_speed"], (config.bodies.capacity,))
     if defaults["gravity"].shape != (g.ndim,):
         raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
-    return Params(kappa=kappa, sources=sources, erosion=erosion, sediment=sediment, acid=acid, **defaults)
+    return Params(
+        kappa=kappa, sources=sources, erosion=erosion, sediment=sediment, acid=acid, laws=laws, **defaults
+    )
+
+
+def _law_params(config: Config, given, dtype) -> dict:
+    """``Params.laws``: per registered law of ``config`` its constants as ``(capacity,)`` arrays
+    (``given[name][key]``, a number or one value per slot; a law's default where left out)."""
+    given = dict(given or {})
+    out = {}
+    for law in config.laws:
+        values = dict(given.pop(law.name, {}))
+        consts = {}
+        for key, spec in law.constants.items():
+            v = values.pop(key, spec.default)
+            if v is None:
+                raise ValueError(f"make_params: laws.{law.name}.{key} is required")
+            consts[key] = jnp.broadcast_to(jnp.asarray(v, dtype), (config.bodies.capacity,))
+        if values:
+            raise ValueError(
+                f"make_params: laws.{law.name} has no constant {sorted(values)[0]!r}; it has {sorted(law.constants)}"
+            )
+        out[law.name] = consts
+    if given:
+        raise ValueError(f"make_params: laws names {sorted(given)[0]!r}, which is not in Config.laws")
+    return out
 
 
 def make_state(
@@ -390,6 +433,7 @@ def make_state(
         diffusion_residual=jnp.asarray(0.0, dtype),
         cfl=jnp.asarray(0.0, dtype),
         nan_step=jnp.full((len(field_names(config)),), -1, jnp.int32),
+        unconverged=jnp.zeros(2, jnp.int32),
         bodies=bodies,
         levelset_cfl=None if settings is None else jnp.asarray(0.0, dtype),
         bubbles=None if config.bubbles is None else bubble_law.make_bubbles(config.bubbles, g.ndim, dtype),
@@ -440,9 +484,25 @@ def max_speed(u) -> jnp.ndarray:
 def step(state: State, params: Params, config: Config) -> State:
     """Advance one time step ``state.dt``: the paper's operator splitting, in order.
 
-    advect (velocity and fields, MacCormack or semi-Lagrangian, RK2 back-trace) -> sources ->
-    buoyancy -> viscosity (implicit) -> pressure projection (multigrid PCG) -> diffusion of each
-    field (implicit). Pure, jit-able, and differentiable in forward and reverse mode.
+    1. rigid motion of the bodies' frames; the solids' fluid fractions at the step's end;
+    2. advection of the fields and the velocity (MacCormack or semi-Lagrangian, RK2 back-trace,
+       after half of the last pressure gradient: the pressure predictor);
+    3. sources of the fields;
+    4. gravity and buoyancy;
+    5. viscosity (implicit);
+    6. pressure projection (multigrid-preconditioned CG; the solids' velocity on their faces);
+    7. diffusion of each field (implicit);
+    8. settling of the suspended sediment, equation (10);
+    9. acid (5.3): the reaction's normal speed moves the reacting surfaces, equation (2), and the
+       acid, heat and gas products it exchanges; bubbles (7) born at the reaction sites and moved;
+    10. the surfaces moved by the flow, equation (2): the set speed plus erosion (5.1, the shear
+        stress of step 6's flow) and deposition (11), and the mass they exchange with the
+        suspension (9);
+    11. reinitialisation of the bodies' level sets every ``solids.reinit_every`` steps;
+    12. diagnostics: the first step each field went non-finite, the solves' statistics, the CFL
+        numbers.
+
+    Pure, jit-able, and differentiable in forward and reverse mode.
     """
     g, bcs = config.grid, config.boundaries
     dt = state.dt
@@ -556,49 +616,18 @@ def step(state: State, params: Params, config: Config) -> State:
             scalars[sed.field], dt, params.gravity, g, bcs, fractions, params.sediment, sed.hindered
         )
 
-    # Surfaces of the bodies: equation (2) with the normal speeds, then reinitialisation.
+    # Surfaces of the bodies: every surface law of jaxerode.laws (acid's split step, then the
+    # body speed, erosion, deposition and registered laws together: equation (2)), then
+    # reinitialisation.
     levelset_cfl = state.levelset_cfl
     settings = config.bodies
     bubbles = state.bubbles
-    if bodies is not None and config.acid is not None:
-        # strong acid (5.3): the reaction moves the surfaces in a split step of its own, so that
-        # the acid, heat and gas it exchanges match the metal it dissolved exactly
-        before = bodies
-        bodies, speed = acid_law.react(bodies, scalars, g, params.acid, config.acid, dt)
-        bodies, levelset_cfl = solid.advance_surfaces(bodies, speed, dt, settings)
-        scalars, moles, sites = acid_law.exchange(before, bodies, scalars, g, params.acid, config.acid)
-        if config.bubbles is not None:
-            gas = sum(nu for f, nu in config.acid.reaction.products if f == config.bubbles.gas)
-            bubbles = bubble_law.update(
-                state.bubbles,
-                gas * moles,
-                sites,
-                u,
-                g,
-                bcs,
-                params.gravity,
-                params.bubble_rise_speed,
-                dt,
-                config.bubbles,
-            )
-    if bodies is not None and config.moves_surfaces_by_flow:
-        d = g.ndim
-        speed = jnp.broadcast_to(params.body_speed.reshape((-1,) + (1,) * d), bodies.phi.shape)
-        if config.erosion is not None:
-            # erosion (5.1): the flow at the end of the step shears each surface
-            speed = speed + erosion_law.erosion_speed(bodies, u, g, bcs, params.erosion, config.erosion)
-        velocity = None
-        if sed is not None and sed.ground:
-            # deposition (11): ground surfaces rise against gravity where sediment arrives
-            velocity = sediment_law.deposition_velocity(
-                bodies, scalars[sed.field], params.gravity, g, params.sediment, sed
-            )
-        before = bodies
-        bodies, cfl_flow = solid.advance_surfaces(bodies, speed, dt, settings, velocity)
-        levelset_cfl = cfl_flow if config.acid is None else jnp.maximum(levelset_cfl, cfl_flow)
-        if sed is not None and sed.exchange:
-            # what the bodies lost goes into suspension, what they gained comes out of it
-            scalars[sed.field] = sediment_law.exchange_mass(before, bodies, scalars[sed.field], g, sed)
+    if bodies is not None and config.moves_surfaces:
+        surface = laws_mod.Surface(bodies, u, scalars, params, config, dt, bubbles)
+        surface, moved_cfl = laws_mod.move_surfaces(surface, None)
+        bodies, scalars, bubbles = surface.bodies, surface.scalars, surface.bubbles
+        if moved_cfl is not None:
+            levelset_cfl = moved_cfl
     if bodies is not None and config.moves_surfaces and settings.reinit_every:
         bodies = jax.lax.cond(
             (state.step + 1) % settings.reinit_every == 0,
@@ -632,6 +661,8 @@ def step(state: State, params: Params, config: Config) -> State:
         diffusion_residual=_worst(solves, "residual", dtype),
         cfl=max_speed(state.u) * dt / g.min_spacing,
         nan_step=nan_step,
+        unconverged=state.unconverged
+        + jnp.stack([~pstats["converged"], ~_all_converged(solves)]).astype(jnp.int32),
         bodies=bodies,
         levelset_cfl=levelset_cfl,
         bubbles=bubbles,
@@ -642,6 +673,12 @@ def _worst(solves, key, dtype):
     if not solves:
         return jnp.zeros((), dtype)
     return jnp.max(jnp.stack([jnp.asarray(st[key]).astype(dtype) for st in solves]))
+
+
+def _all_converged(solves):
+    if not solves:
+        return jnp.asarray(True)
+    return jnp.all(jnp.stack([st["converged"] for st in solves]))
 
 
 def make_step(config: Config):

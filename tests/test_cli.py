@@ -20,7 +20,7 @@ import pytest
 import skimage.io
 
 import jaxerode as je
-from jaxerode import cli, simulate
+from jaxerode import cli, outputs, simulate, timestep
 from jaxerode import scene as sc
 
 TINY = """
@@ -95,6 +95,7 @@ STATE_LEAVES = {
     "diffusion_residual",
     "cfl",
     "nan_step",
+    "unconverged",
 }
 
 
@@ -191,15 +192,15 @@ def ck_step(out):
 def test_substeps_follow_the_cfl_rule(tiny):
     scene = sc.load_scene(tiny)
     h = 1 / 16
-    assert simulate.substeps(scene, 0.0) == 1
-    assert simulate.substeps(scene, 1.0) == 1
-    assert simulate.substeps(scene, 2.0) == math.ceil(0.05 * 2.0 / (0.9 * h)) == 2
-    assert simulate.substeps(scene, 10.0) == 9
+    assert timestep.substeps(scene, 0.0) == 1
+    assert timestep.substeps(scene, 1.0) == 1
+    assert timestep.substeps(scene, 2.0) == math.ceil(0.05 * 2.0 / (0.9 * h)) == 2
+    assert timestep.substeps(scene, 10.0) == 9
     # Walls, inflows and obstacles set a speed floor before the fluid moves: here a disc of
     # radius 0.12 spinning at 2 rad/s.
     spinning = dataclasses.replace(scene.config.obstacles[0], angular_velocity=2.0)
     cfg = dataclasses.replace(scene.config, obstacles=(spinning,))
-    assert simulate.speed_bound(cfg) == pytest.approx(2.0 * (0.12 + h))
+    assert timestep.speed_bound(cfg) == pytest.approx(2.0 * (0.12 + h))
 
 
 def test_resume_continues_to_the_same_result(tiny, full_run, tmp_path):
@@ -471,7 +472,7 @@ def test_preview_is_y_up_with_the_chosen_range(tiny):
     y = np.asarray(scene.config.grid.cell_centres())[..., 1]
     host = je.make_state(scene.config, scalars={"smoke": y})
     scene = dataclasses.replace(scene, output=dataclasses.replace(scene.output, preview_range=(0.0, 1.0)))
-    img = simulate.preview_image(host, scene).astype(int)
+    img = outputs.preview_image(host, scene).astype(int)
     assert img.shape == (64, 64, 3)
     # inferno: bright at the top (high y), dark at the bottom.
     assert img[0, 0].sum() > 500 and img[-1, 0].sum() < 100
@@ -531,7 +532,7 @@ def test_a_scene_with_bodies_through_the_cli(tmp_path, capsys):
     assert line.startswith("dissolving: 2D 16x16 cells") and "0 obstacles, 1 body (lump)" in line
     out = tmp_path / "out"
     assert cli.main(["run", str(path), "--out", str(out), "--frames", "1", "--quiet"]) == 0
-    assert sorted(os.listdir(out / "contours")) == ["frame_0000.svg", "frame_0001.svg"]
+    assert sorted(os.listdir(out / "contours")) == ["frame_00000.svg", "frame_00001.svg"]
     s = json.loads((out / "summary.json").read_text())
     assert set(s["per_frame"][1]["bodies"]["lump"]) == {"volume", "mass", "centre"}
     assert cli.main(["run", str(path), "--out", str(out), "--frames", "2", "--resume", "--quiet"]) == 0

@@ -196,7 +196,7 @@ def test_a_frame_file_of_jaxerode_run_is_a_target_met_to_round_off(flume_run):
 
 @pytest.mark.parametrize("mesh_as", ["points", "surface"])
 def test_a_runs_outline_svg_is_a_target_met_and_recovered(flume_run, mesh_as):
-    """The run's outline SVG at t = 0.2 s (``contours/frame_0002.svg``) is a points target: the
+    """The run's outline SVG at t = 0.2 s (``contours/frame_00002.svg``) is a points target: the
     simulated level set at its points, met to the SVG's 7 digits at the run's constants, and
     k, tau_c recovered within 2% from a start 3x off in opposite directions. Two-sided
     (``mesh_as="surface"``: the simulated surface against the outline's distance too) the same,
@@ -207,7 +207,7 @@ def test_a_runs_outline_svg_is_a_target_met_and_recovered(flume_run, mesh_as):
     scene = sc.load_scene(str(path))
     g = scene.config.grid
     domain = (tuple(g.origin), tuple(o + n * h for o, n, h in zip(g.origin, g.shape, g.spacing)))
-    svg = folder / "run" / "contours" / "frame_0002.svg"
+    svg = folder / "run" / "contours" / "frame_00002.svg"
     target = Target.from_file(svg, 0.2, scene.state.bodies, 0, bounds=domain, mesh_as=mesh_as)
     assert target.kind == "points" and len(target.data) > 30
     assert (target.distance is None) == (mesh_as == "points")

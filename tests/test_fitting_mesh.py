@@ -31,7 +31,7 @@ def test_3d_obj_mesh_of_a_run_is_a_target(tmp_path):
     raw = scenes.bath3d(steps=10, A=25.0)
     raw["time"] = {"frames": 2, "frame_dt": 0.1, "dt": 0.02}
     scene, run = _run(tmp_path, raw)
-    mesh = run / "meshes" / "metal_0002.obj"
+    mesh = run / "meshes" / "metal_00002.obj"
     truth = {"acid.A": 25.0}
     for mesh_as, at_truth_loss in (("points", 1e-9), ("surface", 5e-5)):
         target = Target.from_file(mesh, 0.2, scene.state.bodies, 0, mesh_as=mesh_as)

@@ -372,7 +372,7 @@ def test_draw_contours_marks_the_circle_and_nothing_else():
     changed = np.any(out != img, axis=-1)
     rows, cols = np.nonzero(changed)
     pix = 2.0 / 160  # world size of a pixel
-    # pixel centres, with row 0 at the top (y = 1.0) as in simulate.preview_image
+    # pixel centres, with row 0 at the top (y = 1.0) as in outputs.preview_image
     xy = np.stack([-1.0 + (cols + 0.5) * pix, 1.0 - (rows + 0.5) * pix], -1)
     assert np.all(np.abs(np.linalg.norm(xy - centre, axis=1) - r) < 0.75 * pix * np.sqrt(2))
     assert changed.sum() > 0.9 * 2 * np.pi * r / pix  # the whole circle, without gaps

@@ -161,7 +161,7 @@ def test_spacing_scalar_or_per_axis_and_origin():
 def test_fixed_dt_that_divides_the_frame_and_meets_cfl_is_accepted():
     s = sc.parse_scene(edit("time.dt", 0.0125))
     assert s.dt == 0.0125
-    assert je.simulate.substeps(s, 123.0) == 4  # a fixed dt ignores the speed
+    assert je.timestep.substeps(s, 123.0) == 4  # a fixed dt ignores the speed
 
 
 # ---------------------------------------------------------------------------------------------

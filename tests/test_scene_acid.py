@@ -10,7 +10,7 @@ import pytest
 import skimage.io
 
 from jaxerode import scene as sc
-from jaxerode import simulate
+from jaxerode import outputs, simulate
 
 BASE = {
     "scene": {"name": "acid2d"},
@@ -187,5 +187,5 @@ def test_tiny_acid_scene_writes_bubbles_and_keeps_the_stoichiometry(tmp_path):
     with np.load(tmp_path / "frames" / "frame_00000.npz") as f:
         assert f["bubbles/x"].shape == (0, 2)
     img = skimage.io.imread(tmp_path / "preview" / "frame_00002.png")
-    assert np.sum(np.all(img[..., :3] == simulate.BUBBLE_COLOR, axis=-1)) >= 4
+    assert np.sum(np.all(img[..., :3] == outputs.BUBBLE_COLOR, axis=-1)) >= 4
     assert json.loads((tmp_path / "summary.json").read_text())["per_frame"][-1]["bubbles"] == bub

@@ -22,7 +22,7 @@ import skimage.io
 import trimesh
 
 from jaxerode import bodies as B
-from jaxerode import meshes, simulate
+from jaxerode import meshes, outputs, simulate, timestep
 from jaxerode import scene as sc
 
 H2 = 0.01  # body cells of the 2D scenes (local length)
@@ -539,13 +539,13 @@ def run2d(tmp_path_factory):
 
 def test_2d_run_writes_svg_contours_previews_with_outlines_and_body_records(run2d):
     scene, out, summary = run2d
-    assert sorted(os.listdir(out / "contours")) == [f"frame_{k:04d}.svg" for k in range(4)]
-    svg = ET.parse(out / "contours" / "frame_0003.svg").getroot()
+    assert sorted(os.listdir(out / "contours")) == [f"frame_{k:05d}.svg" for k in range(4)]
+    svg = ET.parse(out / "contours" / "frame_00003.svg").getroot()
     paths = [e for e in svg.iter() if e.tag.endswith("path")]
     assert len(paths) == 1 and paths[0].get("d").startswith("M") and svg.get("viewBox") == "0 0 1 1"
     img = skimage.io.imread(out / "preview" / "frame_00003.png")
     assert img.shape == (128, 128, 3)
-    outline = np.all(img == simulate.CONTOUR_COLOR, axis=-1)
+    outline = np.all(img == outputs.CONTOUR_COLOR, axis=-1)
     assert outline.sum() > 40
     # the outline pixels lie on the body's surface: sample the body's phi there
     rows, cols = np.nonzero(outline)
@@ -568,7 +568,7 @@ def test_2d_run_writes_svg_contours_previews_with_outlines_and_body_records(run2
     # a disc's worth of perimeter times the distance: the loss over 0.15 s is close to P * 0.2 * 0.15
     perimeter = sum(
         np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1))
-        for c in meshes.contours(*simulate.body_view(scene.state.bodies, 0)[:2])
+        for c in meshes.contours(*outputs.body_view(scene.state.bodies, 0)[:2])
     )
     assert vol[0] - vol[-1] == pytest.approx(perimeter * 0.2 * 0.15, rel=0.25)
 
@@ -613,8 +613,8 @@ def test_adaptive_substeps_keep_the_level_set_within_its_bound(run2d):
     fast = eqx.tree_at(lambda p: p.body_speed, scene.params, jnp.full_like(scene.params.body_speed, -3.0))
     s = dataclasses.replace(scene, params=fast)
     rate = 3.0 * 2 / 0.025  # |speed| * sum(1/h)
-    assert simulate.levelset_rates(s.config, s.params, s.state)[0] == pytest.approx(rate)
-    assert simulate.substeps(s, 0.0) == math.ceil(0.05 * rate / (0.5 * 4))
+    assert timestep.levelset_rates(s.config, s.params, s.state)[0] == pytest.approx(rate)
+    assert timestep.substeps(s, 0.0) == math.ceil(0.05 * rate / (0.5 * 4))
 
 
 RUN3 = {
@@ -640,10 +640,10 @@ RUN3 = {
 def test_3d_run_writes_meshes_whose_volume_tracks_the_mass_properties(tmp_path):
     summary = simulate.run(sc.parse_scene(RUN3, source="ball.toml"), tmp_path, progress=False)
     names = sorted(os.listdir(tmp_path / "meshes"))
-    assert names == [f"ball_{k:04d}.ply" for k in range(3)]
+    assert names == [f"ball_{k:05d}.ply" for k in range(3)]
     vols = []
     for k in range(3):
-        mesh = trimesh.load(tmp_path / "meshes" / f"ball_{k:04d}.ply")
+        mesh = trimesh.load(tmp_path / "meshes" / f"ball_{k:05d}.ply")
         assert mesh.is_watertight and mesh.volume > 0
         rec = summary["per_frame"][k]["bodies"]["ball"]
         assert mesh.volume == pytest.approx(rec["volume"], rel=0.03)
@@ -656,7 +656,7 @@ def test_3d_run_writes_meshes_whose_volume_tracks_the_mass_properties(tmp_path):
     with np.load(tmp_path / "frames" / "frame_00002.npz") as f:
         assert f["bodies/ball/phi"].shape == (16, 16, 16) and "pressure" not in f
     img = skimage.io.imread(tmp_path / "preview" / "frame_00002.png")
-    assert np.all(img == simulate.CONTOUR_COLOR, axis=-1).sum() > 50  # the ball's silhouette
+    assert np.all(img == outputs.CONTOUR_COLOR, axis=-1).sum() > 50  # the ball's silhouette
 
 
 def test_a_frame_whose_level_set_needs_too_many_steps_stops_naming_the_body(run2d, tmp_path):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import skimage.io
 
-from jaxerode import cli, simulate
+from jaxerode import cli, outputs, simulate, timestep
 from jaxerode import scene as sc
 
 HB = 0.025  # body cells (local length)
@@ -360,11 +360,11 @@ def test_settling_speed_joins_the_step_bound():
     raw = edit(FLUME, "sediment.radius", 1e-3)  # Stokes speed (2/9) 1e-6 * 1500 * 9.81 / 2e-3 = 1.635 m/s
     s = sc.parse_scene(raw, source="f.toml")
     stokes = 2 / 9 * 1e-6 * 1500 * 9.81 / 2e-3
-    assert simulate.settling_bound(s.config, s.params) == pytest.approx(stokes, rel=1e-6)
-    assert simulate.speed_bound(s.config, s.state) == pytest.approx(1.0)  # the inflow alone
-    assert simulate.speed_bound(s.config, s.state, s.params) == pytest.approx(stokes, rel=1e-6)
+    assert timestep.settling_bound(s.config, s.params) == pytest.approx(stokes, rel=1e-6)
+    assert timestep.speed_bound(s.config, s.state) == pytest.approx(1.0)  # the inflow alone
+    assert timestep.speed_bound(s.config, s.state, s.params) == pytest.approx(stokes, rel=1e-6)
     h = 1 / 16
-    assert simulate.substeps(s, simulate.speed_bound(s.config, s.state, s.params)) == math.ceil(
+    assert timestep.substeps(s, timestep.speed_bound(s.config, s.state, s.params)) == math.ceil(
         0.1 * stokes / (0.9 * h)
     )
     msg = error(edit(raw, "time.dt", 0.05))
@@ -375,7 +375,7 @@ def test_sediment_fluxes_through_inflow_and_open_sides():
     raw = edit(FLUME, "boundaries.x_lower.values", {"sediment": 3.0, "dye": 1.0})
     s = sc.parse_scene(raw, source="f.toml")
     host = s.state
-    into, out = simulate.sediment_fluxes(host, s)
+    into, out = outputs.sediment_fluxes(host, s)
     assert into == pytest.approx(3.0 * 1.0 * 1.0)  # value * speed * the side's height
     assert out == pytest.approx(0.0)
     # a uniform suspension leaving through the open side at 0.5 m/s
@@ -383,7 +383,7 @@ def test_sediment_fluxes_through_inflow_and_open_sides():
     moved = eqx.tree_at(
         lambda st: (st.u, st.scalars), host, (u, {**host.scalars, "sediment": host.scalars["sediment"] + 2.0})
     )
-    into, out = simulate.sediment_fluxes(moved, s)
+    into, out = outputs.sediment_fluxes(moved, s)
     assert into == pytest.approx(3.0 * 0.5) and out == pytest.approx(2.0 * 0.5)
 
 
@@ -451,7 +451,7 @@ def test_eroded_mass_goes_into_suspension(flume_run):
     )
     top = (np.abs(x[..., 1] - 0.1) < HB) & (np.abs(x[..., 0]) < 0.08)
     assert np.all(phi2[: CELLS[0], : CELLS[1]][top] > phi0[: CELLS[0], : CELLS[1]][top] + 0.005)
-    assert (out / "contours" / "frame_0002.svg").exists() and (out / "preview" / "frame_00002.png").exists()
+    assert (out / "contours" / "frame_00002.svg").exists() and (out / "preview" / "frame_00002.png").exists()
 
 
 def test_erosion_drives_the_level_set_bound_and_names_the_body(flume_run, tmp_path):
@@ -459,15 +459,15 @@ def test_erosion_drives_the_level_set_bound_and_names_the_body(flume_run, tmp_pa
     for its level-set bound; an erosion too fast for solids.max_substeps stops the run with an
     error naming the body and its erosion."""
     scene, out, _ = flume_run
-    state, _ = simulate.load_checkpoint(out / "checkpoint.npz", scene.state)
-    rates = simulate.levelset_rates(scene.config, scene.params, state)
-    speeds = simulate.surface_speeds(scene.config, scene.params, state)
+    state, _ = outputs.load_checkpoint(out / "checkpoint.npz", scene.state)
+    rates = timestep.levelset_rates(scene.config, scene.params, state)
+    speeds = timestep.surface_speeds(scene.config, scene.params, state)
     assert rates[0] > 0 and speeds[0] > 0
     assert rates[0] == pytest.approx(speeds[0] * 2 / HB, rel=1e-6)  # max |s| (1/hx + 1/hy)
     fast = eqx.tree_at(lambda p: p.erosion.k, scene.params, scene.params.erosion.k * 4000)
-    n = simulate.substeps(dataclasses.replace(scene, params=fast), 0.0, state)
+    n = timestep.substeps(dataclasses.replace(scene, params=fast), 0.0, state)
     assert (
-        n >= math.ceil(scene.frame_dt * simulate.levelset_rates(scene.config, fast, state)[0] / (0.5 * 4))
+        n >= math.ceil(scene.frame_dt * timestep.levelset_rates(scene.config, fast, state)[0] / (0.5 * 4))
         and n > 10
     )
     bad = dataclasses.replace(scene, params=fast, max_substeps=5)

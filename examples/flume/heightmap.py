@@ -16,7 +16,7 @@ import os
 import numpy as np
 import skimage.io
 
-from jaxerode.simulate import colormap
+from jaxerode.outputs import colormap
 
 
 def heights(path: str, body: str = "block") -> np.ndarray:

@@ -157,8 +157,11 @@ def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=N
     Stops at ``||b - A y|| <= max(rtol ||b||, atol, 4 eps (anorm ||y|| + ||b||))`` (L2 norms; ``atol``
     and ``anorm``, a bound on the operator's norm, may be traced).
 
-    Returns ``(y, stats)``. The preconditioner and warm start shape the iteration only, not the
-    answer, so they are held out of differentiation (lineax requires that of its options).
+    Returns ``(y, stats)``: ``num_steps``, ``residual`` (relative) and ``converged`` (False where
+    the iteration stopped at ``max_steps`` short of the tolerance; the answer is then returned as it
+    stands, never raised on, so a jitted rollout keeps going and the caller decides). The
+    preconditioner and warm start shape the iteration only, not the answer, so they are held out of
+    differentiation (lineax requires that of its options).
     """
     struct = jax.ShapeDtypeStruct(b.shape, b.dtype)
     tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
@@ -175,4 +178,5 @@ def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=N
     dyn, static = eqx.partition(options, eqx.is_array)
     options = eqx.combine(lax.stop_gradient(dyn), static)
     sol = lx.linear_solve(op, b, PCG(rtol=rtol, max_steps=max_steps), options=options, throw=False)
-    return sol.value, sol.stats
+    stats = dict(sol.stats, converged=sol.result == lx.RESULTS.successful)
+    return sol.value, stats

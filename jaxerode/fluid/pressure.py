@@ -146,8 +146,8 @@ def project(
             (``multigrid.vcycle_preconditioner``): for solids that move or change every step.
 
     Returns:
-        ``(u, q, stats)`` with ``stats = {"num_steps", "residual"}`` (``residual``: the true
-        residual relative to that of the warm start); ``u`` equals ``u_solid`` on fully solid faces.
+        ``(u, q, stats)`` with ``stats = {"num_steps", "residual", "converged"}`` (``residual``: the
+        true residual relative to that of the warm start); ``u`` equals ``u_solid`` on fully solid faces.
     """
     weights = face_weights(grid, bcs, fractions)  # ``poisson``'s weights: walls and inflows zeroed
     stencil = multigrid.stencil_parts(grid, weights, dirichlet, keep_buffers)
