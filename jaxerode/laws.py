@@ -97,6 +97,10 @@ class SurfaceLaw(abc.ABC):
     split: ClassVar[bool] = False
     constants: ClassVar[dict[str, Constant]] = {}
 
+    def moves(self) -> bool:
+        """Whether the law moves surfaces at all (deposition without ground bodies only exchanges)."""
+        return True
+
     def normal_speed(self, s: Surface):
         """``(capacity, *body_shape)`` normal speed (world length/time), or None."""
         return None
@@ -171,6 +175,9 @@ class Deposition(SurfaceLaw):
 
     name: ClassVar[str] = "sediment"
     config: sediment_law.SedimentConfig = None
+
+    def moves(self) -> bool:
+        return bool(self.config.ground)
 
     def velocity(self, s: Surface):
         sed = self.config
@@ -280,9 +287,8 @@ def flow_moves(config) -> bool:
     on ground bodies or a registered law."""
     if config.bodies is None:
         return False
-    deposits = config.sediment is not None and bool(config.sediment.ground)
-    extra = any(not law.split for law in config.laws)
-    return config.bodies.move_surfaces or config.erosion is not None or deposits or extra
+    others = (law for law in surface_laws(config) if not law.split and not isinstance(law, SetSpeed))
+    return config.bodies.move_surfaces or any(law.moves() for law in others)
 
 
 def _sum(parts):

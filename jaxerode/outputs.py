@@ -34,8 +34,11 @@ CHECKPOINT = "checkpoint.npz"
 SUMMARY = "summary.json"
 LOCK = ".jaxerode.lock"
 # The folders and files a run writes; --overwrite removes these and nothing else.
-OUTPUT_DIRS = ("frames", "preview", "meshes", "contours", "vtk")
-OUTPUT_FILES = (SUMMARY, CHECKPOINT, "series.pvd", "preview.gif")
+VTK_DIR = "vtk"
+PVD = "series.pvd"
+VIDEO = "preview.gif"
+OUTPUT_DIRS = ("frames", "preview", "meshes", "contours", VTK_DIR)
+OUTPUT_FILES = (SUMMARY, CHECKPOINT, PVD, VIDEO)
 
 
 def frame_name(stem: str, frame: int, ext: str) -> str:
@@ -722,9 +725,6 @@ class OutputFolder:
 # ---------------------------------------------------------------------------------------------
 # ParaView: VTK image data per frame and a .pvd series.
 
-VTK_DIR = "vtk"
-PVD = "series.pvd"
-VIDEO = "preview.gif"
 _VTK_TYPES = {np.dtype(np.float32): "Float32", np.dtype(np.float64): "Float64", np.dtype(np.uint8): "UInt8"}
 
 

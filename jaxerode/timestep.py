@@ -87,12 +87,7 @@ def speed_bound(
 def _phenomena(config: world.Config) -> bool:
     """Whether a surface law other than the bodies' own constant speeds acts (erosion,
     deposition, acid, a registered law): the surface speeds then come from the state."""
-    return any(not isinstance(law, laws.SetSpeed) for law in laws.surface_laws(config) if _acts(law))
-
-
-def _acts(law) -> bool:
-    """Whether a law moves surfaces at all (deposition without ground bodies only exchanges)."""
-    return not (isinstance(law, laws.Deposition) and not law.config.ground)
+    return any(law.moves() and not isinstance(law, laws.SetSpeed) for law in laws.surface_laws(config))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
