@@ -131,10 +131,6 @@ class SurfaceLaw(abc.ABC):
         """Per-frame entries of ``summary.json`` (host arrays; default none)."""
         return {}
 
-    def params(self, params) -> dict:
-        """This law's constants in ``params`` (registered laws: ``params.laws[name]``)."""
-        return params.laws[self.name]
-
 
 # ---------------------------------------------------------------------------------------------
 # The built-in laws.
@@ -163,9 +159,6 @@ class Erosion(SurfaceLaw):
         return erosion_law.erosion_speed(
             s.bodies, s.u, cfg.grid, cfg.boundaries, s.params.erosion, self.config
         )
-
-    def params(self, params):
-        return params.erosion
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,9 +189,6 @@ class Deposition(SurfaceLaw):
             before, s.bodies, scalars[sed.field], s.config.grid, sed
         )
         return s.replace(scalars=scalars)
-
-    def params(self, params):
-        return params.sediment
 
 
 @dataclasses.dataclass(frozen=True)
@@ -238,9 +228,6 @@ class Acid(SurfaceLaw):
                 self.bubbles,
             )
         return s.replace(bodies=bodies, scalars=scalars, bubbles=bubbles), cfl
-
-    def params(self, params):
-        return params.acid
 
 
 # ---------------------------------------------------------------------------------------------

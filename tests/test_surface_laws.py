@@ -16,9 +16,13 @@ import pytest
 from fitting import solve
 from fitting.problem import Problem
 from fitting.targets import Target
+import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import laws, simulate, timestep
 from jaxerode import scene as sc
+from jaxerode.phenomena import acid as acid_law
+from jaxerode.phenomena import erosion as erosion_law
+from jaxerode.phenomena import sediment as sediment_law
 
 
 @laws.register
@@ -152,9 +156,25 @@ def test_a_fit_recovers_the_laws_constant_from_a_frame_file(run):
     assert "polish.rate" in available(scene) and default_range("polish.rate") == (1e-6, 1.0)
 
 
-def test_the_built_in_laws_are_instances_of_the_protocol():
-    for law in (laws.SetSpeed(), laws.Erosion(None), laws.Deposition(None), laws.Acid(None)):
-        assert isinstance(law, laws.SurfaceLaw)
+def test_the_built_in_laws_are_one_list_in_the_steps_order():
+    """A Config with every built-in law and the registered one: the acid's split step first, then
+    the summed laws; deposition without ground bodies moves nothing (it only exchanges)."""
+    g = je.Grid((8, 8), 1.0 / 8)
+    fields = (je.ScalarField("sediment"), je.ScalarField("acid"), je.ScalarField("dust"))
+    reaction = acid_law.Reaction(products=(), temperature=None)
+    config = je.Config(
+        g,
+        scalars=fields,
+        bodies=je.BodySettings(capacity=1, shape=(8, 8)),
+        erosion=erosion_law.ErosionConfig(),
+        sediment=sediment_law.SedimentConfig(field="sediment"),
+        acid=acid_law.AcidConfig(reaction=reaction),
+        laws=(Polish(),),
+    )
+    listed = laws.surface_laws(config)
+    assert [type(law) for law in listed] == [laws.Acid, laws.SetSpeed, laws.Erosion, laws.Deposition, Polish]
+    assert [law.split for law in listed] == [True, False, False, False, False]
+    assert [law.moves() for law in listed] == [True, True, True, False, True]
     with pytest.raises(ValueError, match="exists already"):
         laws.register(type("Erosion2", (laws.SurfaceLaw,), {"name": "erosion"}))
 
