@@ -21,14 +21,14 @@ Cases:
   held out of differentiation, so that no cotangent or tangent reaches the fluid (its derivative
   is not the true one); ``flume_no_solve_gradient`` the same with the pressure correction held out
   (no tangent or adjoint pressure solve, and nothing upstream that only feeds one);
-  ``flume_batched_solves`` the true derivative with ``pcg.BATCH_SEQUENTIALLY`` off, so that
+  ``flume_batched_solves`` the true derivative with ``PressureConfig.vmap = "batched"``, so that
   ``jax.jacfwd``'s two tangent solves run as one batched loop (as before 2026-12-21);
   ``surfaces`` the level set alone (erosion speed, level-set advection and reinitialisation) on
   the developed flow of 20 steps, held fixed. ``hlo_ops_*`` count the compiled gradients'
   instructions.
 * ``projection``: the flume's pressure solve alone (``pcg.solve_spd`` with its V-cycle, on the
   fractions after 20 steps) at ``scale`` 1 and 4, for 1, 2, 4 and 8 right-hand sides under
-  ``jax.vmap``: run one after another (``pcg.BATCH_SEQUENTIALLY``, the CPU default) and as one
+  ``jax.vmap``: run one after another (``vmap="sequential"``, the CPU default) and as one
   batched loop, in interleaved rounds (``ms_{sequential,batched}_{n}``); and the same with an
   operator per member (``ms_ops_*``, the weights scaled by 1 + 0.1 i, as a ``Joint``'s
   experiments batch their operators).
@@ -48,6 +48,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import os
 import statistics
@@ -209,7 +210,7 @@ def parts(steps: int, rounds: int = 9) -> dict:
     from common import interleaved
     from jaxerode import bodies as solid
     from jaxerode import world
-    from jaxerode.fluid import pcg, pressure
+    from jaxerode.fluid import pressure
     from jaxerode.phenomena import erosion as erosion_law
 
     scene, dt = _flume(1, steps)
@@ -225,9 +226,12 @@ def parts(steps: int, rounds: int = 9) -> dict:
             (params.erosion.k * x[0], params.erosion.tau_c * x[1]),
         )
 
-    def flume(x):
+    def flume(x, cfg=cfg):
         out = je.rollout(state, scaled(x), cfg, steps, checkpoint="none")
         return jnp.sum(out.bodies.phi**2)
+
+    batched = dataclasses.replace(cfg, pressure=dataclasses.replace(cfg.pressure, vmap="batched"))
+    flume_batched = functools.partial(flume, cfg=batched)
 
     def surfaces(x):
         p = scaled(x)
@@ -265,7 +269,7 @@ def parts(steps: int, rounds: int = 9) -> dict:
         "flume": flume,
         "flume_no_fluid_gradient": flume,
         "flume_no_solve_gradient": flume,
-        "flume_batched_solves": flume,
+        "flume_batched_solves": flume_batched,
         "surfaces": surfaces,
     }
     for name, loss in losses.items():
@@ -274,14 +278,12 @@ def parts(steps: int, rounds: int = 9) -> dict:
             world.erosion_law.erosion_speed = no_fluid_speed
         if name == "flume_no_solve_gradient":
             pressure.solve_spd = no_solve_gradient
-        pcg.BATCH_SEQUENTIALLY = name != "flume_batched_solves"
         try:
             for mode, fn in (("forward", loss), ("rev", jax.grad(loss)), ("jacfwd", jax.jacfwd(loss))):
                 compiled[f"{name}_{mode}"] = jax.jit(fn).lower(x).compile()
                 jax.block_until_ready(compiled[f"{name}_{mode}"](x))
         finally:
             world.erosion_law.erosion_speed, pressure.solve_spd = original_speed, original_solve
-            pcg.BATCH_SEQUENTIALLY = True
     calls = {key: functools.partial(lambda f: jax.block_until_ready(f(x)), f) for key, f in compiled.items()}
     times = interleaved(calls, rounds)
     out = {"grid": list(cfg.grid.shape), "steps": steps, "rounds": rounds}
@@ -320,13 +322,15 @@ def projection(scale: int, rounds: int = 15) -> dict:
     weights = pressure.face_weights(g, bcs, fractions)
     rtol, max_steps = cfg.pressure.rtol, cfg.pressure.max_iterations
 
-    def solve(weights, b):
+    def solve(weights, b, vmap):
         # project's operator, preconditioner and solver, the coefficients built in the program;
         # without project's absolute floors (atol, anorm), which a random right-hand side does not reach
         stencil = multigrid.stencil_parts(g, weights, None, True)
         apply, _, fluid, _ = stencil
         precond = pressure.preconditioner(g, weights, stencil, cfg.pressure, keep_buffers=True)
-        y, stats = pcg.solve_spd(apply, b * fluid, rtol=rtol, max_steps=max_steps, preconditioner=precond)
+        y, stats = pcg.solve_spd(
+            apply, b * fluid, rtol=rtol, max_steps=max_steps, preconditioner=precond, vmap=vmap
+        )
         return y, stats["num_steps"]
 
     rng = np.random.default_rng(0)
@@ -344,11 +348,7 @@ def projection(scale: int, rounds: int = 15) -> dict:
         for mode in ("sequential", "batched"):
             key = f"{kind}{mode}_{n}"
             jax.clear_caches()
-            pcg.BATCH_SEQUENTIALLY = mode == "sequential"
-            try:
-                fn = jax.jit(jax.vmap(solve, in_axes=axes)).lower(w, b).compile()
-            finally:
-                pcg.BATCH_SEQUENTIALLY = True
+            fn = jax.jit(jax.vmap(functools.partial(solve, vmap=mode), in_axes=axes)).lower(w, b).compile()
             y, k = fn(w, b)
             compiled[key], inputs[key] = fn, (w, b)
             steps[key] = [int(v) for v in k]

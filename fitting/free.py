@@ -36,63 +36,41 @@ import numpy as np
 
 from jaxerode import laws
 from jaxerode import scene as sc
-from jaxerode.world import Params
+from jaxerode.phenomena import acid as acid_law
+from jaxerode.phenomena import sediment as sediment_law
+from jaxerode.world import FIELD_CONSTANTS, FLUID_CONSTANTS, Params
 
 TRANSFORMS = ("log", "bounded", "linear")
 
-# (law, constant) -> (default transform, default range (SI), unit text); per-body constants.
-_BODY_LAWS = {
+
+def _spec(c) -> tuple:
+    """(default transform, default range (SI), unit text) of a declared constant."""
+    return (c.transform, c.fit_range, c.unit)
+
+
+# The built-in per-body laws, whose constants live in Params.<law> (a registered law's in Params.laws).
+_BUILT_IN_BODY_LAWS = ("erosion", "acid")
+# Fit-only entries beside the declared constants (jaxerode.settings.Constant, in each law's module).
+_EXTRA = {
     "erosion": {
-        "k": ("log", (1e-9, 1e2), "(length/time)/stress^a"),
-        "K": ("log", (1e-6, 1e6), "stress time^m"),
-        "m": ("log", (0.05, 3.0), "1"),
-        "a": ("log", (0.2, 5.0), "1"),
-        "tau_c": ("log", (1e-4, 1e4), "stress"),
         # Unbounded by default: in 60 L-BFGS steps a range (1e-4..1e4 or 1e-2..1e3 Pa) lowered the
         # synthetic-map test's IoU (tests/test_fitting.py) from 0.95 to 0.85-0.87, though 1e-2..1e3
         # raised a drawn target's (tests/data/art_bite_downstream.png) from 0.941 to 0.960; art
         # direction passes that range itself (examples/fitting/art_direct.py).
         "tau_c_map": ("log", None, "stress, per body cell"),
     },
-    "acid": {
-        "A": ("log", (1e-12, 1e12), "length/time"),
-        "B": ("log", (1.0, 1e6), "temperature"),
-        "molar_mass": ("log", (1e-4, 1e3), "mass/mole"),
-        "etch": ("bounded", (0.0, 0.5), "1"),
-    },
-}
-_ACID_GLOBAL = {
-    "heat": ("linear", None, "energy/mole"),
-    "heat_capacity": ("log", (1e-3, 1e9), "energy/(volume temperature)"),
-    "temperature": ("log", (1.0, 1e5), "temperature"),
-}
-_SEDIMENT = {
-    "radius": ("log", (1e-7, 1e-1), "length"),
-    "particle_density": ("log", (1.0, 1e5), "mass/length^3"),
-    "fluid_density": ("log", (1e-2, 1e5), "mass/length^3"),
-    "viscosity": ("log", (1e-7, 1e3), "mass/(length time)"),
-    "c_max": ("bounded", (0.0, 1.0), "1"),
-    "n": ("log", (0.1, 20.0), "1"),
-}
-_FIELD = ("log", (1e-12, 1e6), "length^2/time")
-_FLUID = {
-    "viscosity": ("log", (1e-12, 1e6), "length^2/time"),
-    "buoyancy_density": ("log", None, "1/[field]"),
-    "buoyancy_temperature": ("log", None, "1/[temperature]"),
 }
 # A start outside a default range widens it to this factor either side of the start.
 _WIDEN = 1e3
 
 
 def _law_constants(law: str) -> dict | None:
-    """(transform, range, unit) of each per-body constant of ``law``: a built-in law's table here,
-    or a registered law's declared constants (:mod:`jaxerode.laws`); None for no such law."""
-    if law in _BODY_LAWS:
-        return _BODY_LAWS[law]
-    cls = laws.REGISTRY.get(law)
-    if cls is None:
+    """(transform, range, unit) of each per-body constant of ``law``, from the constants it
+    declares (:mod:`jaxerode.laws`, built-in or registered); None for no such law."""
+    cls = laws.law_class(law)
+    if cls is None or not cls.constants:
         return None
-    return {k: (c.transform, c.fit_range, c.unit) for k, c in cls.constants.items()}
+    return {**{k: _spec(c) for k, c in cls.constants.items()}, **_EXTRA.get(law, {})}
 
 
 def default_range(name: str):
@@ -109,14 +87,14 @@ def _defaults(parts):
     if len(parts) == 2 and parts[1] in (_law_constants(parts[0]) or {}):
         return _law_constants(parts[0])[parts[1]]
     if len(parts) == 2 and parts[0] == "acid":
-        return _ACID_GLOBAL[parts[1]]
+        return _spec(acid_law.CONSTANTS[parts[1]])
     if len(parts) == 2 and parts[0] == "sediment":
-        return _SEDIMENT[parts[1]]
+        return _spec(sediment_law.CONSTANTS[parts[1]])
     if parts[0] == "bodies" and parts[-1] == "speed":
         return ("linear", None, "length/time")
     if parts[0] == "fields":
-        return _FIELD
-    return _FLUID[parts[1]]
+        return _spec(FIELD_CONSTANTS["kappa"])
+    return _spec(FLUID_CONSTANTS[parts[1]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,7 +219,7 @@ def _check_start(name, start, transform, bounds):
 
 def _slots(scene: sc.Scene, law: str) -> list[tuple[str, int]]:
     """(name, slot) of the bodies that have ``law`` (``erosion``, ``acid`` or a registered law)."""
-    if law in _BODY_LAWS:
+    if law in _BUILT_IN_BODY_LAWS:
         flag = {"erosion": "erodes", "acid": "reacts"}[law]
         return [(b.name, b.slot) for b in scene.bodies if getattr(b, flag)]
     return [(b.name, b.slot) for b in scene.bodies if law in b.laws]
@@ -249,7 +227,7 @@ def _slots(scene: sc.Scene, law: str) -> list[tuple[str, int]]:
 
 def _body_laws(scene: sc.Scene) -> list[str]:
     """The per-body laws of ``scene`` with constants: erosion, acid and its registered laws."""
-    return [law for law in _BODY_LAWS if getattr(scene.params, law) is not None] + [
+    return [law for law in _BUILT_IN_BODY_LAWS if getattr(scene.params, law) is not None] + [
         law.name for law in scene.config.laws
     ]
 
@@ -267,9 +245,9 @@ def available(scene: sc.Scene) -> list[str]:
         for name, _ in bodies:
             names += [f"bodies.{name}.{law}.{c}" for c in consts]
         if law == "acid":
-            names += [f"acid.{c}" for c in _ACID_GLOBAL]
+            names += [f"acid.{c}" for c in acid_law.CONSTANTS]
     if p.sediment is not None:
-        names += [f"sediment.{c}" for c in _SEDIMENT]
+        names += [f"sediment.{c}" for c in sediment_law.CONSTANTS]
     if p.body_speed is not None:
         names += [f"bodies.{b.name}.speed" for b in scene.bodies]
     names += [f"fields.{f}.kappa" for f in p.kappa]
@@ -334,7 +312,7 @@ def resolve(
     if law is not None:
         default_transform, default_bounds, unit = _law_constants(law)[const]
         field = "tau_c" if const == "tau_c_map" else const
-        if law in _BODY_LAWS:
+        if law in _BUILT_IN_BODY_LAWS:
             get_all = lambda q, law=law, field=field: getattr(getattr(q, law), field)
         else:
             get_all = lambda q, law=law, field=field: q.laws[law][field]
@@ -362,12 +340,12 @@ def resolve(
             get, put = _set_per_body(get_all, slots, ())
             current = float(arr[slots[0]])
     elif parts[0] == "acid":
-        default_transform, default_bounds, unit = _ACID_GLOBAL[parts[1]]
+        default_transform, default_bounds, unit = _spec(acid_law.CONSTANTS[parts[1]])
         getter = lambda q, c=parts[1]: getattr(q.acid, c)
         get, put = getter, lambda q, v, g=getter: eqx.tree_at(g, q, jnp.asarray(v, g(q).dtype))
         current = float(getter(p))
     elif parts[0] == "sediment":
-        default_transform, default_bounds, unit = _SEDIMENT[parts[1]]
+        default_transform, default_bounds, unit = _spec(sediment_law.CONSTANTS[parts[1]])
         getter = lambda q, c=parts[1]: getattr(q.sediment, c)
         get, put = getter, lambda q, v, g=getter: eqx.tree_at(g, q, jnp.asarray(v, g(q).dtype))
         current = float(getter(p))
@@ -378,7 +356,7 @@ def resolve(
         current = float(np.asarray(p.body_speed)[slot])
     elif parts[0] == "fields":
         field = parts[1]
-        default_transform, default_bounds, unit = _FIELD
+        default_transform, default_bounds, unit = _spec(FIELD_CONSTANTS["kappa"])
 
         def get(q, f=field):
             return q.kappa[f]
@@ -389,7 +367,7 @@ def resolve(
         current = float(p.kappa[field])
     else:  # fluid.*
         attr = parts[1]
-        default_transform, default_bounds, unit = _FLUID[attr]
+        default_transform, default_bounds, unit = _spec(FLUID_CONSTANTS[attr])
         get = lambda q, a=attr: getattr(q, a)
         put = lambda q, v, a=attr: eqx.tree_at(
             lambda r: getattr(r, a), q, jnp.asarray(v, getattr(q, a).dtype)

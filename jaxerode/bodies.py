@@ -35,6 +35,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import levelset
 from .frame import Frame, rotation_matrix
+from .settings import check, setting
 
 # phi of an empty slot and of points far outside every body (world length units, large but finite
 # so that min-reductions and their derivatives stay finite).
@@ -458,31 +459,23 @@ class BodySettings:
         rigid_motion: move each frame with its body's velocity and angular velocity.
     """
 
-    capacity: int
-    shape: tuple[int, ...]
-    scheme: str = "weno5"
-    cfl: float = 0.5
-    max_substeps: int = 4
-    move_surfaces: bool = False
-    reinit_every: int = 10
-    reinit_iterations: int = 10
-    rigid_motion: bool = True
+    # The integer bounds are far above any real use and low enough that a slip (a few extra
+    # zeros) is refused at once instead of a compile or a loop that never ends.
+    capacity: int = setting(kind="int", low=1, high=65536)
+    shape: tuple[int, ...] = ()
+    scheme: str = setting("weno5", choices=levelset.SCHEMES)
+    cfl: float = setting(0.5, low=0.0, high=1.0, low_open=True)
+    max_substeps: int = setting(4, low=1, high=1000)
+    move_surfaces: bool = setting(False)
+    reinit_every: int = setting(10, low=0, high=10**6)
+    reinit_iterations: int = setting(10, low=1, high=1000)  # about that many cells from the surface
+    rigid_motion: bool = setting(True)
 
     def __post_init__(self):
         object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
-        if self.capacity < 1:
-            raise ValueError(f"BodySettings.capacity must be at least 1, got {self.capacity!r}")
         if len(self.shape) not in (2, 3) or any(n < 4 for n in self.shape):
             raise ValueError(f"BodySettings.shape must be 2 or 3 entries >= 4, got {self.shape!r}")
-        if self.scheme not in levelset.SCHEMES:
-            raise ValueError(f"BodySettings.scheme must be one of {levelset.SCHEMES}, got {self.scheme!r}")
-        if not 0 < self.cfl <= 1:
-            raise ValueError(f"BodySettings.cfl must be in (0, 1], got {self.cfl!r}")
-        for name in ("max_substeps", "reinit_iterations"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"BodySettings.{name} must be at least 1, got {getattr(self, name)!r}")
-        if self.reinit_every < 0:
-            raise ValueError(f"BodySettings.reinit_every must be >= 0, got {self.reinit_every!r}")
+        check(self)
 
 
 def move_frames(bodies: Bodies, dt) -> Bodies:

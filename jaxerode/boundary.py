@@ -15,6 +15,7 @@ import dataclasses
 import jax.numpy as jnp
 
 from .grid import Grid, pad_ghosts, take
+from .settings import check, setting
 
 KINDS = ("wall", "open", "inflow", "periodic")
 PROFILES = ("uniform", "parabolic")
@@ -35,18 +36,15 @@ class Side:
         values: scalar values carried in by an inflow, as ``((name, value), ...)``; others enter at 0.
     """
 
-    kind: str = "wall"
+    kind: str = setting("wall", choices=KINDS)
     velocity: tuple[float, ...] | None = None
-    slip: bool = False
-    speed: float = 0.0
-    profile: str = "uniform"
+    slip: bool = setting(False)
+    speed: float = setting(0.0, low=0.0)
+    profile: str = setting("uniform", choices=PROFILES)
     values: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"Side.kind must be one of {KINDS}, got {self.kind!r}")
-        if self.profile not in PROFILES:
-            raise ValueError(f"Side.profile must be one of {PROFILES}, got {self.profile!r}")
+        check(self)
         if self.velocity is not None:
             object.__setattr__(self, "velocity", tuple(float(v) for v in self.velocity))
         object.__setattr__(self, "values", tuple((str(k), float(v)) for k, v in self.values))

@@ -22,7 +22,7 @@ from .fluid.pcg import solve_spd
 from .grid import Grid, cell_gradient, divergence, laplacian
 
 
-def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
+def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps, vmap="auto"):
     """One theta-scheme step of ``dq/dt = c lap(q)``.
 
     Args:
@@ -33,6 +33,7 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
         free: 1 where ``q`` is unknown, 0 where it is held at its current value.
         theta: 1 for backward Euler, 1/2 for Crank-Nicolson.
         diag_bound: an upper bound of the diagonal of ``-lap`` (1/length^2), for Jacobi.
+        vmap: how a vmapped solve runs (:data:`jaxerode.fluid.pcg.VMAP_MODES`).
 
     Returns ``(q_new, stats)`` (``num_steps``, ``residual`` relative to the right-hand side, and
     ``converged``).
@@ -53,13 +54,22 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps):
     # itself is a poor first guess. The norm bound lets PCG stop at the attainable accuracy.
     anorm = jax.lax.stop_gradient(1.0 + theta * c_dt * diag_bound)
     out, stats = solve_spd(
-        apply, rhs, rtol=rtol, max_steps=max_steps, preconditioner=lambda r: r / diag, anorm=anorm
+        apply, rhs, rtol=rtol, max_steps=max_steps, preconditioner=lambda r: r / diag, anorm=anorm, vmap=vmap
     )
     return out, stats
 
 
 def diffuse_scalar(
-    S, kappa_dt, grid: Grid, bcs: Boundaries, fractions, name="", theta=1.0, rtol=1e-6, max_steps=200
+    S,
+    kappa_dt,
+    grid: Grid,
+    bcs: Boundaries,
+    fractions,
+    name="",
+    theta=1.0,
+    rtol=1e-6,
+    max_steps=200,
+    vmap="auto",
 ):
     """Diffuse a cell-centred scalar: ``div(f grad S)`` with face fluid fractions ``f`` (no flux
     through solids or walls; inflows hold their value). ``kappa_dt`` is kappa times dt (length^2)."""
@@ -73,10 +83,12 @@ def diffuse_scalar(
 
     free = jnp.ones_like(S)
     bound = sum(4.0 / h**2 for h in grid.spacing)
-    return implicit_diffuse(S, kappa_dt, lap, free, theta, bound, rtol, max_steps)
+    return implicit_diffuse(S, kappa_dt, lap, free, theta, bound, rtol, max_steps, vmap)
 
 
-def diffuse_velocity(u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0, rtol=1e-6, max_steps=200):
+def diffuse_velocity(
+    u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0, rtol=1e-6, max_steps=200, vmap="auto"
+):
     """Viscous step for each MAC component (``nu_dt`` is kinematic viscosity times dt, length^2).
 
     Returns ``(u, stats)`` with the largest iteration count and residual of the components' solves.
@@ -92,7 +104,7 @@ def diffuse_velocity(u, nu_dt, grid: Grid, bcs: Boundaries, fractions, theta=1.0
             return laplacian(pad_face(v, a, grid, bcs), grid.spacing)
 
         free = boundary_face_mask(grid, bcs, a, ua.dtype) * (fractions[a] > 0).astype(ua.dtype)
-        new, st = implicit_diffuse(ua, nu_dt, lap, free, theta, bound, rtol, max_steps)
+        new, st = implicit_diffuse(ua, nu_dt, lap, free, theta, bound, rtol, max_steps, vmap)
         out.append(new)
         stats.append(st)
     # the worst of the components' solves

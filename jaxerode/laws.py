@@ -31,34 +31,32 @@ import dataclasses
 from typing import Any, ClassVar
 
 import jax.numpy as jnp
+import numpy as np
 
 from . import bodies as solid
 from .phenomena import acid as acid_law
 from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
+from .settings import Constant
 
-
-@dataclasses.dataclass(frozen=True)
-class Constant:
-    """One per-body constant of a registered law.
-
-    Attributes:
-        default: its value where the body's table leaves it out (None: required).
-        low, high: the range the scene accepts (inclusive; None: open).
-        unit: its unit, for messages and fit reports.
-        transform: the fit's default transform (``"log"``, ``"bounded"``, ``"linear"``).
-        fit_range: the fit's default range (SI), or None.
-        off: its value on bodies without the law's table (where the law must do nothing).
-    """
-
-    default: float | None = None
-    low: float | None = None
-    high: float | None = None
-    unit: str = "1"
-    transform: str = "linear"
-    fit_range: tuple[float, float] | None = None
-    off: float = 0.0
+__all__ = [
+    "Constant",
+    "Surface",
+    "SurfaceLaw",
+    "SetSpeed",
+    "Erosion",
+    "Deposition",
+    "Acid",
+    "REGISTRY",
+    "BUILT_IN",
+    "register",
+    "law_class",
+    "surface_laws",
+    "flow_moves",
+    "move_surfaces",
+    "bound_motion",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,8 +125,9 @@ class SurfaceLaw(abc.ABC):
         """The normal speed the stability bound counts (default :meth:`normal_speed`)."""
         return self.normal_speed(s)
 
-    def record(self, host, scene) -> dict:
-        """Per-frame entries of ``summary.json`` (host arrays; default none)."""
+    def record(self, host, scene, bodies: dict) -> dict:
+        """Per-frame entries of ``summary.json`` (default none): ``host`` is the frame's State on
+        the host, ``bodies`` the frame's body records (name -> volume, mass, centre)."""
         return {}
 
 
@@ -152,6 +151,7 @@ class Erosion(SurfaceLaw):
     """Erosion (paper 5.1, equations 7-9): the flow's shear stress wears the surfaces away."""
 
     name: ClassVar[str] = "erosion"
+    constants: ClassVar[dict[str, Constant]] = erosion_law.CONSTANTS
     config: erosion_law.ErosionConfig = None
 
     def normal_speed(self, s: Surface):
@@ -180,6 +180,22 @@ class Deposition(SurfaceLaw):
             s.bodies, s.scalars[sed.field], s.params.gravity, s.config.grid, s.params.sediment, sed
         )
 
+    def record(self, host, scene, bodies: dict) -> dict:
+        """The sediment budget: suspended and ground mass (mass), flows in and out (mass/time)."""
+        sed = self.config
+        into, out = sediment_law.boundary_fluxes(host, scene.config, scene.params)
+        suspended = np.sum(host.scalars[sed.field], dtype=np.float64) * scene.config.grid.cell_volume
+        return {
+            "sediment": {
+                "suspended_mass": float(suspended),
+                "ground_mass": sum(
+                    (bodies[b.name]["mass"] for b in scene.bodies if b.slot in sed.ground), 0.0
+                ),
+                "inflow_rate": into,
+                "outflow_rate": out,
+            }
+        }
+
     def exchange(self, before, s: Surface) -> Surface:
         sed = self.config
         if not sed.exchange:
@@ -199,8 +215,16 @@ class Acid(SurfaceLaw):
 
     name: ClassVar[str] = "acid"
     split: ClassVar[bool] = True
+    constants: ClassVar[dict[str, Constant]] = acid_law.BODY_CONSTANTS
     config: acid_law.AcidConfig = None
     bubbles: bubble_law.BubbleConfig | None = None
+
+    def record(self, host, scene, bodies: dict) -> dict:
+        """The bubble counts (alive, born and dropped for lack of slots), with bubbles."""
+        b = host.bubbles
+        if b is None:
+            return {}
+        return {"bubbles": {"alive": int(np.sum(b.alive)), "born": int(b.born), "dropped": int(b.dropped)}}
 
     def bound_speed(self, s: Surface):
         # the reaction's own split step, counted with the flow's: a bound on both
@@ -249,6 +273,12 @@ def register(law: type[SurfaceLaw]) -> type[SurfaceLaw]:
         raise ValueError(f"register: a surface law named {name!r} exists already")
     REGISTRY[name] = law
     return law
+
+
+def law_class(name: str) -> type[SurfaceLaw] | None:
+    """The law whose scene table is ``[bodies.<name>]``: a built-in one or a registered one."""
+    built_in = {"speed": SetSpeed, "erosion": Erosion, "sediment": Deposition, "acid": Acid}
+    return built_in.get(name) or REGISTRY.get(name)
 
 
 def surface_laws(config) -> tuple[SurfaceLaw, ...]:

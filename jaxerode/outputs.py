@@ -12,7 +12,6 @@ from __future__ import annotations
 import functools
 import glob
 import json
-import math
 import os
 import shutil
 
@@ -26,7 +25,6 @@ from .files import atomic_write
 from .frame import Frame
 from .grid import Grid
 from .laws import surface_laws
-from .phenomena import sediment as sediment_law
 from .scene import Scene, SceneError
 
 
@@ -407,72 +405,19 @@ def _save_png(path: str, img: np.ndarray) -> None:
 # The loop.
 
 
-def sediment_fluxes(host: world.State, scene: Scene) -> tuple[float, float]:
-    """The suspended sediment's mass flow (mass/s, mass/(length s) in 2D) through the domain's sides
-    at this instant: ``(into the domain through the inflows, out through the open sides)``.
-
-    An inflow carries its ``values`` entry for the field at the boundary faces' normal velocity; an
-    open side carries the next cell's concentration at the outward velocity (inflow through an open
-    side counts as negative outflow), plus the settling flux ``S u_s`` where gravity points out of it.
-    """
-    config = scene.config
-    sed, g = config.sediment, config.grid
-    S = np.asarray(host.scalars[sed.field], np.float64)
-    gravity = np.asarray(scene.params.gravity, np.float64)
-    gnorm = float(np.linalg.norm(gravity)) or 1.0
-    into = out = 0.0
-    for a in range(g.ndim):
-        if g.periodic[a]:
-            continue
-        area = math.prod(h for b, h in enumerate(g.spacing) if b != a)
-        u = np.asarray(host.u[a], np.float64)
-        for end, side in enumerate(config.boundaries[a]):
-            face = np.take(u, -1 if end else 0, axis=a)
-            inward = -face if end else face  # normal velocity into the domain
-            if side.kind == "inflow":
-                value = dict(side.values).get(sed.field, 0.0)
-                into += float(np.sum(value * inward)) * area
-            elif side.kind == "open":
-                cell = np.take(S, -1 if end else 0, axis=a)
-                out -= float(np.sum(cell * inward)) * area
-                down = gravity[a] / gnorm
-                if (down > 0) == bool(end) and down != 0:
-                    w = np.asarray(
-                        sediment_law.settling_speed(
-                            jnp.asarray(cell), jnp.asarray(gravity), scene.params.sediment, sed.hindered
-                        ),
-                        np.float64,
-                    )
-                    out += float(np.sum(cell * w)) * abs(down) * area
-    return into, out
-
-
 def frame_record(
     host: world.State, scene: Scene, frame: int, n: int, dt: float, peak: float, ls_peak=0.0
 ) -> dict:
     """One entry of the summary's ``per_frame``: time, steps, CFL numbers, solver statistics, the
-    fields' integrals (field x length^d) and, where present, the bodies' mass properties, the
-    sediment budget (mass, mass/s) and the bubble counts."""
+    fields' integrals (field x length^d) and, where present, the bodies' mass properties and each
+    surface law's own entries (:meth:`jaxerode.laws.SurfaceLaw.record`: the sediment budget, the
+    bubble counts, ...)."""
     vol = scene.config.grid.cell_volume
     extra = {}
     if scene.bodies:
         extra = {"levelset_cfl": float(ls_peak), "bodies": body_records(host, scene)}
-    sed = scene.config.sediment
-    if sed is not None:
-        into, out = sediment_fluxes(host, scene)
-        extra["sediment"] = {
-            "suspended_mass": float(np.sum(host.scalars[sed.field], dtype=np.float64) * vol),
-            "ground_mass": sum(
-                (extra["bodies"][b.name]["mass"] for b in scene.bodies if b.slot in sed.ground), 0.0
-            ),
-            "inflow_rate": into,
-            "outflow_rate": out,
-        }
     for law in surface_laws(scene.config):
-        extra.update(law.record(host, scene))
-    if host.bubbles is not None:
-        b = host.bubbles
-        extra["bubbles"] = {"alive": int(np.sum(b.alive)), "born": int(b.born), "dropped": int(b.dropped)}
+        extra.update(law.record(host, scene, extra.get("bodies", {})))
     return {
         "frame": frame,
         "t": float(host.t),

@@ -38,9 +38,8 @@ import numpy as np
 from . import bodies as solid
 from . import boundary as bc
 from . import density as density_fields
-from . import laws, levelset
+from . import laws, levelset, settings
 from . import shapes as prim
-from .fluid.advect import SCHEMES
 from .fluid.pressure import PressureConfig
 from .frame import Frame, rotation_matrix
 from .grid import Grid
@@ -50,8 +49,19 @@ from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
 from .shapes import SHAPES, Obstacle
 from .errors import SceneError
+from .settings import check as check_settings
+from .settings import setting
 from .timestep import check_fixed_dt
-from .world import Config, Params, ScalarField, State, make_params, make_state
+from .world import (
+    FIELD_CONSTANTS,
+    FLUID_CONSTANTS,
+    Config,
+    Params,
+    ScalarField,
+    State,
+    make_params,
+    make_state,
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -329,6 +339,47 @@ def tables(spec: dict[str, Key]) -> Parser:
     return parse
 
 
+_INHERIT = object()
+
+
+def range_parser(rng: settings.Range) -> Parser:
+    """The parser of a value in ``rng`` (a :class:`jaxerode.settings.Range`)."""
+    if rng.kind == "bool":
+        return boolean()
+    if rng.kind == "str":
+        return string(rng.choices)
+    if rng.kind == "int":
+        return integer(low=rng.low, high=rng.high)
+    return number(low=rng.low, high=rng.high, low_open=rng.low_open, high_open=rng.high_open)
+
+
+def setting_key(cls, name: str, default: Any = _INHERIT) -> Key:
+    """The scene key of setting ``name`` of the config dataclass ``cls``
+    (:func:`jaxerode.settings.setting`): its range, and its default unless ``default`` is given
+    (a field without a default is required)."""
+    if default is _INHERIT:
+        default = settings.default_of(cls, name)
+        default = _REQUIRED if default is dataclasses.MISSING else default
+    return Key(range_parser(settings.range_of(cls, name)), default)
+
+
+def settings_keys(cls, *names: str) -> dict[str, Key]:
+    """:func:`setting_key` of each of ``names`` (the scene key has the field's name)."""
+    return {name: setting_key(cls, name) for name in names}
+
+
+def constant_key(c: settings.Constant, default: Any = _INHERIT) -> Key:
+    """The scene key of a declared constant: its range, and its default (none: required)."""
+    if default is _INHERIT:
+        default = _REQUIRED if c.default is None else c.default
+    return Key(range_parser(c.range), default)
+
+
+def constants_keys(constants: dict[str, settings.Constant], *names: str) -> dict[str, Key]:
+    """:func:`constant_key` of each of ``names`` (all of ``constants`` when none are named)."""
+    return {name: constant_key(constants[name]) for name in names or constants}
+
+
 def read_table(raw: Any, spec: dict[str, Key], path: str, ctx: _Ctx) -> dict[str, Any]:
     """Check ``raw`` against ``spec``: unknown keys (with close names suggested), required keys,
     each value's type and range. Returns every key of ``spec``, defaults filled in."""
@@ -370,14 +421,8 @@ _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 MAX_CELLS_PER_AXIS = 2**20  # fluid and body grids; the memory estimate bounds their product
 MAX_FRAMES = 10**6  # time.frames and output.every
 MAX_SUBSTEPS = 10**6  # time.max_substeps: fluid steps per frame
-MAX_PRESSURE_ITERATIONS = 100_000  # fluid.pressure.max_iterations (the default is 500)
-MAX_SMOOTHING = 100  # fluid.pressure.smoothing: sweeps per multigrid level (the default is 2)
-MAX_LEVELSET_SUBSTEPS = 1000  # solids.max_substeps: level-set substeps per fluid step
-MAX_REINIT_EVERY = 10**6  # solids.reinit_every: fluid steps between reinitialisations
-MAX_REINIT_ITERATIONS = 1000  # solids.reinit_iterations (about that many cells from the surface)
-MAX_BODIES = 65536  # solids.capacity: slots in the body stack
-MAX_BUBBLES = 2**24  # bubbles.capacity
-MAX_BIRTHS = 2**20  # bubbles.births_per_step
+# The bounds of the keys that are settings of a config dataclass live on its fields
+# (jaxerode.settings.setting): fluid.pressure.*, solids.*, bubbles.*.
 MAX_PREVIEW_SIDE = 8192  # pixels per side of a preview drawn more than one pixel per cell
 # Names the output files and the NaN report use for themselves.
 RESERVED_NAMES = (
@@ -435,38 +480,31 @@ TIME = {
     "frames": Key(integer(low=1, high=MAX_FRAMES), _REQUIRED),
     "frame_dt": Key(POSITIVE, _REQUIRED),
     "dt": Key(POSITIVE),
-    "cfl": Key(number(low=0.0, high=1.0, low_open=True), 0.9),
+    "cfl": setting_key(Config, "cfl"),
     "max_cfl": Key(POSITIVE, 4.0),
     "max_substeps": Key(integer(low=1, high=MAX_SUBSTEPS), 1000),
 }
 
-PRESSURE = {
-    "rtol": Key(number(low=0.0, high=1.0, low_open=True, high_open=True), 1e-5),
-    "max_iterations": Key(integer(low=1, high=MAX_PRESSURE_ITERATIONS), 500),
-    "preconditioner": Key(string(("multigrid", "jacobi", "none")), "multigrid"),
-    "smoothing": Key(integer(low=1, high=MAX_SMOOTHING), 2),
-}
+PRESSURE = settings_keys(PressureConfig, "rtol", "max_iterations", "preconditioner", "smoothing")
 
 FLUID = {
-    "advection": Key(string(SCHEMES), "maccormack"),
+    "advection": setting_key(Config, "advection"),
     "interpolation": Key(string(tuple(INTERPOLATION)), "linear"),
-    "viscosity": Key(NONNEGATIVE, 0.0),
+    "viscosity": constant_key(FLUID_CONSTANTS["viscosity"]),
     "viscosity_scheme": Key(string(tuple(SCHEMES_BY_NAME)), "backward_euler"),
     "diffusion_scheme": Key(string(tuple(SCHEMES_BY_NAME)), "backward_euler"),
-    "diffusion_rtol": Key(number(low=0.0, high=1.0, low_open=True, high_open=True), 1e-6),
-    "density": Key(POSITIVE, 1.0),
+    "diffusion_rtol": setting_key(Config, "diffusion_rtol"),
+    "density": constant_key(FLUID_CONSTANTS["density"]),
     "gravity": Key(vector(ANY_NUMBER)),
-    "pressure_predictor": Key(boolean(), True),
+    "pressure_predictor": setting_key(Config, "pressure_predictor"),
     "initial_velocity": Key(vector(ANY_NUMBER)),
     "pressure": Key(table(PRESSURE), {}),
 }
 
 SIDE = {
-    "kind": Key(string(bc.KINDS), "wall"),
+    **settings_keys(bc.Side, "kind"),
     "velocity": Key(vector(ANY_NUMBER)),
-    "slip": Key(boolean(), False),
-    "speed": Key(NONNEGATIVE, 0.0),
-    "profile": Key(string(bc.PROFILES), "uniform"),
+    **settings_keys(bc.Side, "slip", "speed", "profile"),
     "values": Key(mapping(ANY_NUMBER), {}),
 }
 # Keys of a side that only one kind uses; giving them to another kind is a mistake worth reporting.
@@ -502,10 +540,9 @@ def _initial(v, path, ctx):
 
 FIELD = {
     "name": Key(_field_name, _REQUIRED),
-    "kappa": Key(NONNEGATIVE, 0.0),
-    "diffuse": Key(boolean()),
-    "advect": Key(boolean(), True),
-    "conservative": Key(boolean(), False),
+    "kappa": constant_key(FIELD_CONSTANTS["kappa"]),
+    "diffuse": Key(boolean()),  # default: whether kappa > 0
+    **settings_keys(ScalarField, "advect", "conservative"),
     "initial": Key(_initial, 0.0),
     "sources": Key(tables(SOURCE_REGION), []),
 }
@@ -516,34 +553,65 @@ OBSTACLE = {
     "angular_velocity": Key(lambda v, p, c: (ANY_NUMBER if c.ndim == 2 else vector(ANY_NUMBER))(v, p, c)),
 }
 
+MESH_FORMATS = ("obj", "ply", "stl", "glb")
+MASS_METHODS = ("smooth", "count")
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """What ``jaxerode.simulate.run`` writes.
+
+    Attributes:
+        preview: the field drawn in the PNG previews (a scalar name, ``pressure``, ``speed`` or,
+            in 2D, ``vorticity``), or None for none.
+        every: frames between outputs (frame files and previews; the last frame is always written).
+        fields: what goes in the frame files: scalar names, ``pressure``, ``velocity``.
+        preview_range: fixed (low, high) of the colour map, or None for each frame's own range.
+        colormap: ``inferno``, ``viridis``, ``gray`` or ``coolwarm``.
+        preview_scale: pixels per cell of the preview.
+        projection: 3D previews: ``max`` (maximum along z) or ``mid`` (the middle z slice).
+        mesh_format: 3D bodies: the format of the per-frame meshes (``obj``, ``ply``, ``stl``, ``glb``).
+        mass_properties: how the per-frame body volumes and masses are summed (``smooth`` or
+            ``count``, see :func:`jaxerode.bodies.mass_properties`).
+        vtk: write VTK image data per frame (``vtk/``) and the ``series.pvd`` series (ParaView).
+        video: write ``preview.gif`` of the previews at the end of the run.
+        video_fps: the GIF's frames per second.
+    """
+
+    preview: str | None = None
+    every: int = setting(1, low=1, high=MAX_FRAMES)
+    fields: tuple[str, ...] = ()
+    preview_range: tuple[float, float] | None = None
+    colormap: str = setting("inferno", choices=COLORMAPS)
+    preview_scale: int = setting(1, low=1)  # bounded by the size of the picture it makes (_output)
+    projection: str = setting("max", choices=("max", "mid"))
+    mesh_format: str = setting("obj", choices=MESH_FORMATS)
+    mass_properties: str = setting("smooth", choices=MASS_METHODS)
+    vtk: bool = setting(False)
+    video: bool = setting(True)
+    video_fps: float = setting(10.0, low=0.1, high=100.0)
+
+    def __post_init__(self):
+        check_settings(self)
+
+
 OUTPUT = {
     "preview": Key(string()),
-    "every": Key(integer(low=1, high=MAX_FRAMES), 1),
+    "every": setting_key(Output, "every"),
     "fields": Key(vector(string(), length=None)),
     "preview_range": Key(vector(ANY_NUMBER, length=2)),
-    "colormap": Key(string(COLORMAPS)),
-    "preview_scale": Key(integer(low=1)),  # bounded by the size of the picture it makes (_output)
-    "projection": Key(string(("max", "mid")), "max"),
-    "vtk": Key(boolean(), False),
-    "video": Key(boolean(), True),
-    "video_fps": Key(number(low=0.1, high=100.0), 10.0),
+    "colormap": setting_key(Output, "colormap", None),  # default: by the field drawn (_output)
+    "preview_scale": setting_key(Output, "preview_scale", None),  # default: by the grid's size
+    **settings_keys(Output, "projection", "vtk", "video", "video_fps"),
 }
 
 # Solid bodies ([solids], [[bodies]]): each body is a level set on a grid of its own (paper 4.1).
 
-MESH_FORMATS = ("obj", "ply", "stl", "glb")
-MASS_METHODS = ("smooth", "count")
-
 SOLIDS = {
-    "capacity": Key(integer(low=1, high=MAX_BODIES)),
-    "scheme": Key(string(levelset.SCHEMES), "weno5"),
-    "cfl": Key(number(low=0.0, high=1.0, low_open=True), 0.5),
-    "max_substeps": Key(integer(low=1, high=MAX_LEVELSET_SUBSTEPS), 4),
-    "reinit_every": Key(integer(low=0, high=MAX_REINIT_EVERY), 10),
-    "reinit_iterations": Key(integer(low=1, high=MAX_REINIT_ITERATIONS), 10),
-    "mass_properties": Key(string(MASS_METHODS), "smooth"),
-    "mesh_format": Key(string(MESH_FORMATS), "obj"),
-    "rigid_motion": Key(boolean(), True),
+    "capacity": setting_key(solid.BodySettings, "capacity", None),  # default: the bodies given
+    **settings_keys(solid.BodySettings, "scheme", "cfl", "max_substeps", "reinit_every", "reinit_iterations"),
+    **settings_keys(Output, "mass_properties", "mesh_format"),  # what the outputs report
+    **settings_keys(solid.BodySettings, "rigid_motion"),
 }
 
 
@@ -758,13 +826,7 @@ def _body_name(v, path, ctx):
 
 # Erosion (paper 5.1): [erosion] holds the settings, each eroding body an ``erosion`` table.
 
-EROSION = {
-    "shear": Key(string(erosion_law.SHEAR), "tangential"),
-    "distance": Key(POSITIVE, 1.0),
-    "distance_m": Key(POSITIVE),
-    "band": Key(POSITIVE, 3.0),
-    "smooth": Key(NONNEGATIVE, 0.0),
-}
+EROSION = settings_keys(erosion_law.ErosionConfig, "shear", "distance", "distance_m", "band", "smooth")
 TAU_C = {
     "expression": Key(string()),
     "file": Key(string()),
@@ -844,29 +906,18 @@ def _tau_c(v, path, ctx):
 
 
 BODY_EROSION = {
-    "k": Key(NONNEGATIVE, _REQUIRED),
-    "K": Key(POSITIVE, 1.0),
-    "m": Key(POSITIVE, 0.5),
-    "a": Key(POSITIVE, 1.0),
-    "tau_c": Key(_tau_c, ("constant", 0.0)),
+    **constants_keys(erosion_law.CONSTANTS, "k", "K", "m", "a"),
+    "tau_c": Key(_tau_c, ("constant", erosion_law.CONSTANTS["tau_c"].default)),
     "protect": Key(lambda v, p, c: _shape_list(v, p, c), ()),
 }
 
 # Sedimentation (paper 5.2).
 
 SEDIMENT = {
-    "field": Key(string(), "sediment"),
-    "hindered": Key(string(sediment_law.HINDERED), "paper"),
-    "radius": Key(POSITIVE, 1e-4),
-    "particle_density": Key(POSITIVE, 2650.0),
-    "fluid_density": Key(POSITIVE, 1000.0),
-    "viscosity": Key(POSITIVE, 1e-3),
-    "c_max": Key(number(low=0.0, high=1.0, low_open=True), 0.7),
-    "n": Key(POSITIVE, 5.0),
-    "exchange": Key(boolean(), True),
-    "distance": Key(POSITIVE, 1.0),
-    "distance_m": Key(POSITIVE),
-    "ground": Key(vector(string(), length=None), ()),
+    **settings_keys(sediment_law.SedimentConfig, "field", "hindered"),
+    **constants_keys(sediment_law.CONSTANTS),
+    **settings_keys(sediment_law.SedimentConfig, "exchange", "distance", "distance_m"),
+    "ground": Key(vector(string(), length=None), ()),  # body names (SedimentConfig.ground: slots)
 }
 
 
@@ -891,36 +942,24 @@ def _products(v, path, ctx):
 
 
 REACTION = {
-    "acid": Key(string(), "acid"),
-    "acid_per_metal": Key(POSITIVE, 2.0),
-    "products": Key(_products, {"gas": 1.0}),
+    **settings_keys(acid_law.Reaction, "acid", "acid_per_metal"),
+    "products": Key(_products, dict(settings.default_of(acid_law.Reaction, "products"))),
+    # default: a fixed acid.temperature (the API's Reaction reads a "temperature" field)
     "temperature": Key(_reaction_temperature),
 }
 ACID = {
     "reaction": Key(table(REACTION)),
-    "distance": Key(POSITIVE, 1.0),
-    "distance_m": Key(POSITIVE),
-    "band": Key(POSITIVE, 3.0),
-    "etch_width": Key(POSITIVE, 1.5),
-    "heat": Key(ANY_NUMBER, 0.0),
-    "heat_capacity": Key(POSITIVE, 1.0),
-    "temperature": Key(POSITIVE),
+    **settings_keys(acid_law.AcidConfig, "distance", "distance_m", "band", "etch_width"),
+    **constants_keys(acid_law.CONSTANTS, "heat", "heat_capacity"),
+    # given or not: a fixed temperature only applies without a temperature field
+    "temperature": constant_key(acid_law.CONSTANTS["temperature"], None),
 }
-BODY_ACID = {
-    "A": Key(NONNEGATIVE, _REQUIRED),
-    "B": Key(NONNEGATIVE, 0.0),
-    "molar_mass": Key(POSITIVE, 1.0),
-    "etch": Key(number(low=0.0, high=0.5), 0.0),
-}
+BODY_ACID = constants_keys(acid_law.BODY_CONSTANTS)
 BUBBLES = {
-    "gas": Key(string(), "gas"),
-    "capacity": Key(integer(low=1, high=MAX_BUBBLES), 4096),
-    "gas_per_bubble": Key(POSITIVE, 1e-4),
-    "births_per_step": Key(integer(low=1, high=MAX_BIRTHS), 64),
-    "seed": Key(integer(low=0), 0),  # int32, as integer() caps every key
-    "rise_speed": Key(NONNEGATIVE, 0.1),
+    **settings_keys(bubble_law.BubbleConfig, "gas", "capacity", "gas_per_bubble", "births_per_step", "seed"),
+    **constants_keys(bubble_law.CONSTANTS),
 }
-DEFAULT_TEMPERATURE = 300.0
+DEFAULT_TEMPERATURE = acid_law.CONSTANTS["temperature"].default
 
 
 def optional_table(spec: dict[str, Key]) -> Parser:
@@ -955,10 +994,7 @@ BODY = {
 def law_table(law) -> dict[str, Key]:
     """The ``[bodies.<name>]`` table of a registered surface law (:func:`jaxerode.laws.register`),
     from its ``constants``: numbers within their ranges, required where a constant has no default."""
-    return {
-        key: Key(number(low=c.low, high=c.high), _REQUIRED if c.default is None else c.default)
-        for key, c in law.constants.items()
-    }
+    return constants_keys(law.constants)
 
 
 def body_spec() -> dict[str, Key]:
@@ -1022,41 +1058,6 @@ def schema_keys() -> dict[str, tuple[str, ...]]:
 
 # ---------------------------------------------------------------------------------------------
 # The parsed scene.
-
-
-@dataclasses.dataclass(frozen=True)
-class Output:
-    """What ``jaxerode.simulate.run`` writes.
-
-    Attributes:
-        preview: the field drawn in the PNG previews (a scalar name, ``pressure``, ``speed`` or,
-            in 2D, ``vorticity``), or None for none.
-        every: frames between outputs (frame files and previews; the last frame is always written).
-        fields: what goes in the frame files: scalar names, ``pressure``, ``velocity``.
-        preview_range: fixed (low, high) of the colour map, or None for each frame's own range.
-        colormap: ``inferno``, ``viridis``, ``gray`` or ``coolwarm``.
-        preview_scale: pixels per cell of the preview.
-        projection: 3D previews: ``max`` (maximum along z) or ``mid`` (the middle z slice).
-        mesh_format: 3D bodies: the format of the per-frame meshes (``obj``, ``ply``, ``stl``, ``glb``).
-        mass_properties: how the per-frame body volumes and masses are summed (``smooth`` or
-            ``count``, see :func:`jaxerode.bodies.mass_properties`).
-        vtk: write VTK image data per frame (``vtk/``) and the ``series.pvd`` series (ParaView).
-        video: write ``preview.gif`` of the previews at the end of the run.
-        video_fps: the GIF's frames per second.
-    """
-
-    preview: str | None
-    every: int
-    fields: tuple[str, ...]
-    preview_range: tuple[float, float] | None
-    colormap: str
-    preview_scale: int
-    projection: str
-    mesh_format: str = "obj"
-    mass_properties: str = "smooth"
-    vtk: bool = False
-    video: bool = True
-    video_fps: float = 10.0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -2073,6 +2074,11 @@ def _world_box(cells, spacing, origin, frame_np) -> tuple[np.ndarray, np.ndarray
     return world.min(0), world.max(0)
 
 
+def _off_values(constants: dict[str, settings.Constant], capacity: int) -> dict[str, np.ndarray]:
+    """``(capacity,)`` arrays of each constant's ``off`` value (bodies without the law's table)."""
+    return {k: np.full(capacity, float(c.off)) for k, c in constants.items()}
+
+
 def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
     nd = grid.ndim
     if not bodies_t:
@@ -2117,20 +2123,12 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
     dtype = jnp.result_type(float)
     stack = solid.empty(capacity, shape, dtype)
     speed = np.zeros(capacity)
-    # Erosion constants per slot; a body without an erosion table (and an empty slot) has k = 0.
-    erosion = {
-        "k": np.zeros(capacity),
-        "K": np.ones(capacity),
-        "m": np.full(capacity, 0.5),
-        "a": np.ones(capacity),
-        "tau_c": np.zeros((capacity,) + shape),
-    }
-    # Registered laws: per constant one value per slot; a body without the law's table gets the
-    # constant's ``off`` value, at which the law does nothing there.
+    # Per law and constant one value per slot; a body without the law's table (and an empty slot)
+    # gets the constant's ``off`` value, at which the law does nothing there (erosion: k = 0).
+    erosion = _off_values(erosion_law.CONSTANTS, capacity)
+    erosion["tau_c"] = np.full((capacity,) + shape, erosion_law.CONSTANTS["tau_c"].off)
     used = [name for name in laws.REGISTRY if any(b.get(name) is not None for b in bodies_t)]
-    law_params = {
-        name: {k: np.full(capacity, c.off) for k, c in laws.REGISTRY[name].constants.items()} for name in used
-    }
+    law_params = {name: _off_values(laws.REGISTRY[name].constants, capacity) for name in used}
     info = []
     dom_lo = np.asarray(grid.origin)
     dom_hi = dom_lo + np.asarray(grid.size)
@@ -2490,12 +2488,7 @@ def _acid(t, bubbles_t, bodies_t, built: _BuiltBodies, raw, ctx):
         reaction=reaction, band=t["band"], etch_width=t["etch_width"], **_distance("acid", t, raw, ctx)
     )
     capacity = built.settings.capacity
-    per_body = {
-        "A": np.zeros(capacity),
-        "B": np.zeros(capacity),
-        "molar_mass": np.ones(capacity),
-        "etch": np.zeros(capacity),
-    }
+    per_body = _off_values(acid_law.BODY_CONSTANTS, capacity)
     for i, law in reacting:
         slot = built.info[i].slot
         for k, values in per_body.items():

@@ -34,6 +34,7 @@ from .phenomena import acid as acid_law
 from .phenomena import bubbles as bubble_law
 from .phenomena import erosion as erosion_law
 from .phenomena import sediment as sediment_law
+from .settings import Constant, check, setting
 from .shapes import Obstacle
 
 
@@ -51,9 +52,12 @@ class ScalarField:
     """
 
     name: str
-    diffuse: bool = True
-    advect: bool = True
-    conservative: bool = False
+    diffuse: bool = setting(True)
+    advect: bool = setting(True)
+    conservative: bool = setting(False)
+
+    def __post_init__(self):
+        check(self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,16 +96,16 @@ class Config:
     boundaries: bc.Boundaries | None = None
     scalars: tuple[ScalarField, ...] = ()
     obstacles: tuple[Obstacle, ...] = ()
-    advection: str = "maccormack"
-    interpolation: int = 1
-    viscosity: bool = False
-    viscosity_theta: float = 1.0
-    diffusion_theta: float = 1.0
+    advection: str = setting("maccormack", choices=SCHEMES)
+    interpolation: int = setting(1, low=1, high=3)
+    viscosity: bool = setting(False)
+    viscosity_theta: float = setting(1.0, low=0.5, high=1.0)
+    diffusion_theta: float = setting(1.0, low=0.5, high=1.0)
     pressure: PressureConfig = PressureConfig()
-    diffusion_rtol: float = 1e-6
-    diffusion_max_iterations: int = 2000
-    cfl: float = 0.9
-    pressure_predictor: bool = True
+    diffusion_rtol: float = setting(1e-6, low=0.0, high=1.0, low_open=True, high_open=True)
+    diffusion_max_iterations: int = setting(2000, low=1, high=100_000)
+    cfl: float = setting(0.9, low=0.0, high=1.0, low_open=True)
+    pressure_predictor: bool = setting(True)
     buoyancy_density: str | None = None
     buoyancy_temperature: str | None = None
     bodies: solid.BodySettings | None = None
@@ -122,16 +126,9 @@ class Config:
         names = [s.name for s in self.scalars]
         if len(set(names)) != len(names):
             raise ValueError(f"Config.scalars: field names must be unique, got {names}")
-        if self.advection not in SCHEMES:
-            raise ValueError(f"Config.advection must be one of {SCHEMES}, got {self.advection!r}")
+        check(self)
         if self.interpolation not in (1, 3):
             raise ValueError(f"Config.interpolation must be 1 or 3, got {self.interpolation!r}")
-        if not (0 < self.cfl <= 1):
-            raise ValueError(f"Config.cfl must be in (0, 1], got {self.cfl!r}")
-        for name in ("viscosity_theta", "diffusion_theta"):
-            th = getattr(self, name)
-            if not 0.5 <= th <= 1.0:
-                raise ValueError(f"Config.{name} must be in [0.5, 1], got {th!r}")
         for key in ("buoyancy_density", "buoyancy_temperature"):
             field = getattr(self, key)
             if field is not None and field not in names:
@@ -204,6 +201,19 @@ class Config:
         fields and the pressure solver's set-up are then per-step work, not loop invariants."""
         bodies_change = self.bodies is not None and (self.bodies.rigid_motion or self.moves_surfaces)
         return bodies_change or any(ob.moving for ob in self.obstacles)
+
+
+# The fluid's constants (``[fluid]``, ``[buoyancy]``; fit-able as ``fluid.<key>``) and each field's.
+FLUID_CONSTANTS = {
+    "viscosity": Constant(0.0, low=0.0, unit="length^2/time", transform="log", fit_range=(1e-12, 1e6)),
+    "density": Constant(1.0, low=0.0, low_open=True, unit="mass/length^3"),
+    "buoyancy_density": Constant(0.0, unit="1/[field]", transform="log"),
+    "buoyancy_temperature": Constant(0.0, unit="1/[temperature]", transform="log"),
+    "ambient_temperature": Constant(0.0, unit="temperature"),
+}
+FIELD_CONSTANTS = {
+    "kappa": Constant(0.0, low=0.0, unit="length^2/time", transform="log", fit_range=(1e-12, 1e6)),
+}
 
 
 class Params(eqx.Module):
@@ -298,7 +308,7 @@ def make_params(config: Config, **values) -> Params:
     dtype = jnp.result_type(float)
     g = config.grid
     names = config.scalar_names
-    kappa = {n: jnp.asarray(0.0, dtype) for n in names}
+    kappa = {n: jnp.asarray(FIELD_CONSTANTS["kappa"].default, dtype) for n in names}
     for n, v in (values.pop("kappa", None) or {}).items():
         if n not in names:
             raise ValueError(f"make_params: kappa names field {n!r}, but the fields are {list(names)}")
@@ -308,14 +318,7 @@ def make_params(config: Config, **values) -> Params:
         if n not in names:
             raise ValueError(f"make_params: sources names field {n!r}, but the fields are {list(names)}")
         sources[n] = jnp.broadcast_to(jnp.asarray(v, dtype), g.shape)
-    defaults = dict(
-        gravity=jnp.zeros(g.ndim, dtype),
-        buoyancy_density=0.0,
-        buoyancy_temperature=0.0,
-        ambient_temperature=0.0,
-        viscosity=0.0,
-        density=1.0,
-    )
+    defaults = dict(gravity=jnp.zeros(g.ndim, dtype), **{k: c.default for k, c in FLUID_CONSTANTS.items()})
     erosion = values.pop("erosion", None)
     sediment = values.pop("sediment", None)
     if config.sediment is not None:
@@ -331,7 +334,7 @@ def make_params(config: Config, **values) -> Params:
     elif acid is not None:
         raise ValueError("make_params: acid needs Config.acid")
     if config.bubbles is not None:
-        defaults["bubble_rise_speed"] = 0.1
+        defaults["bubble_rise_speed"] = bubble_law.CONSTANTS["rise_speed"].default
     elif "bubble_rise_speed" in values:
         raise ValueError("make_params: bubble_rise_speed needs Config.bubbles")
     known = sorted(defaults) + ["acid", "body_speed", "erosion", "kappa", "sediment", "sources"]
@@ -585,6 +588,7 @@ def step(state: State, params: Params, config: Config) -> State:
             config.viscosity_theta,
             config.diffusion_rtol,
             config.diffusion_max_iterations,
+            config.pressure.vmap,
         )
         solves.append(vstats)
 
@@ -607,6 +611,7 @@ def step(state: State, params: Params, config: Config) -> State:
                 config.diffusion_theta,
                 config.diffusion_rtol,
                 config.diffusion_max_iterations,
+                config.pressure.vmap,
             )
             solves.append(dstats)
 

@@ -244,12 +244,12 @@ def test_inflow_faces_stay_open_next_to_a_solid_elsewhere():
 
 @pytest.mark.parametrize("smoothing", [0, 1.5])
 def test_pressure_config_rejects_a_smoothing_count_below_one(smoothing):
-    with pytest.raises(ValueError, match=r"PressureConfig\.smoothing must be an integer >= 1, got"):
+    with pytest.raises(ValueError, match=r"PressureConfig\.smoothing must be an integer in \[1, 100\], got"):
         je.PressureConfig(smoothing=smoothing)
 
 
 def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
-    """A vmap of ``solve_spd`` (run one member after another on the CPU, ``pcg.BATCH_SEQUENTIALLY``:
+    """A vmap of ``solve_spd`` (run one member after another on the CPU, ``vmap="auto"``:
     its compiled program nests the solve's loop in the map's) gives each member's own solve, for a
     batch of right-hand sides and for a batch of operators; ``jax.jacfwd`` through the solve (its
     tangent solves batched) equals one ``jax.jvp`` per tangent, and a vmap over operators of that
@@ -269,9 +269,11 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
             out.append(1.0 + 0.5 * jnp.sin(s + idx[0] + 2.0 * idx[1]))
         return tuple(out)
 
-    def solve(s, b):
+    def solve(s, b, vmap="auto"):
         apply, diag, keep = multigrid.stencil_operator(g, weights_of(s), open_box)
-        y, stats = solve_spd(apply, b * keep, rtol=1e-12, max_steps=400, preconditioner=lambda r: r / diag)
+        y, stats = solve_spd(
+            apply, b * keep, rtol=1e-12, max_steps=400, preconditioner=lambda r: r / diag, vmap=vmap
+        )
         return y, stats["num_steps"]
 
     bs = jax.random.normal(jax.random.PRNGKey(3), (3,) + g.shape, jnp.float64)
@@ -281,6 +283,14 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
     both = jax.jit(jax.vmap(solve))(ss, bs)
     loops = jax.jit(jax.vmap(solve)).lower(ss, bs).as_text().count("stablehlo.while")
     assert loops == (2 if jax.default_backend() == "cpu" else 1), loops  # the map's and the solve's
+    # PressureConfig.vmap's two explicit modes: a map of solves, or one batched loop (same answer)
+    for mode, want_loops in (("sequential", 2), ("batched", 1)):
+        fn = jax.vmap(lambda s, b, mode=mode: solve(s, b, mode))
+        assert jax.jit(fn).lower(ss, bs).as_text().count("stablehlo.while") == want_loops, mode
+    batched = jax.jit(jax.vmap(lambda s, b: solve(s, b, "batched")))(ss, bs)
+    np.testing.assert_allclose(batched[0], both[0], rtol=0, atol=1e-11 * float(jnp.abs(both[0]).max()))
+    with pytest.raises(ValueError, match="vmap must be one of"):
+        solve(ss[0], bs[0], "parallel")
     for i in range(3):
         y_shared, n_shared = one(ss[1], bs[i])
         y_both, n_both = one(ss[i], bs[i])

@@ -21,6 +21,7 @@ import skimage.io
 
 from jaxerode import cli, outputs, simulate, timestep
 from jaxerode import scene as sc
+from jaxerode.phenomena import sediment as sediment_law
 
 HB = 0.025  # body cells (local length)
 CELLS = [24, 16]
@@ -375,7 +376,7 @@ def test_sediment_fluxes_through_inflow_and_open_sides():
     raw = edit(FLUME, "boundaries.x_lower.values", {"sediment": 3.0, "dye": 1.0})
     s = sc.parse_scene(raw, source="f.toml")
     host = s.state
-    into, out = outputs.sediment_fluxes(host, s)
+    into, out = sediment_law.boundary_fluxes(host, s.config, s.params)
     assert into == pytest.approx(3.0 * 1.0 * 1.0)  # value * speed * the side's height
     assert out == pytest.approx(0.0)
     # a uniform suspension leaving through the open side at 0.5 m/s
@@ -383,7 +384,7 @@ def test_sediment_fluxes_through_inflow_and_open_sides():
     moved = eqx.tree_at(
         lambda st: (st.u, st.scalars), host, (u, {**host.scalars, "sediment": host.scalars["sediment"] + 2.0})
     )
-    into, out = outputs.sediment_fluxes(moved, s)
+    into, out = sediment_law.boundary_fluxes(moved, s.config, s.params)
     assert into == pytest.approx(3.0 * 0.5) and out == pytest.approx(2.0 * 0.5)
 
 

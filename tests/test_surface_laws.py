@@ -50,7 +50,7 @@ class Polish(laws.SurfaceLaw):
         volume = math.prod(g.shape) * g.cell_volume
         return s.replace(scalars={**s.scalars, "dust": s.scalars["dust"] + lost / volume})
 
-    def record(self, host, scene):
+    def record(self, host, scene, bodies):
         vol = scene.config.grid.cell_volume
         return {"polish": {"dust_mass": float(np.sum(host.scalars["dust"], dtype=np.float64) * vol)}}
 

@@ -21,15 +21,15 @@ from jax import lax
 
 # Safety factor of the attainable-accuracy floor (see _iterate).
 ATTAINABLE = 1.0
-# On the CPU a vmapped solve (jax.jacfwd's tangent solves, a batch of scenes) runs its right-hand
-# sides one after another instead of as one batched loop: on the 2-core host the flume's pressure
+# How a vmapped solve (jax.jacfwd's tangent solves, a batch of scenes) runs: "sequential" solves
+# its members one after another, "batched" runs one loop for all (until the slowest converges),
+# "auto" is sequential on the CPU and batched elsewhere. On the 2-core host the flume's pressure
 # solve took 1.35 to 1.73 times as long batched for 2 to 8 right-hand sides at 32x16, and 1.5 to
 # 2.1 times at 128x64 (benchmarks/gradient_profile.py --cases projection, two runs). With an
 # operator per member too the batched loop was 0.8 to 1.13 times as long at 32x16, 1.15 to 1.43
 # times at 128x64 (one run): no clear winner there, so one rule for both. Other backends keep the
-# batched loop (not measured there). Read when a vmapped solve is lowered, for the default backend:
-# jit keeps the program it compiled first, so set it before compiling (or jax.clear_caches()).
-BATCH_SEQUENTIALLY = True
+# batched loop (not measured there).
+VMAP_MODES = ("auto", "sequential", "batched")
 
 
 def _dot(a, b):
@@ -49,6 +49,7 @@ class PCG(lx.AbstractLinearSolver):
     rtol: float
     max_steps: int
     atol: float = 0.0
+    vmap: str = eqx.field(static=True, default="auto")  # one of VMAP_MODES
 
     def init(self, operator, options):
         if not lx.is_positive_semidefinite(operator):
@@ -62,7 +63,7 @@ class PCG(lx.AbstractLinearSolver):
         parts = (self, state, options.get("preconditioner"), options.get("atol"), options.get("anorm"))
         dyn, static = eqx.partition(parts, eqx.is_array)
         iterate = functools.partial(_iterate, static)
-        if BATCH_SEQUENTIALLY and jax.default_backend() == "cpu":
+        if self.vmap == "sequential" or (self.vmap == "auto" and jax.default_backend() == "cpu"):
             iterate = jax.custom_batching.sequential_vmap(iterate)
         y, k, rel, capped = iterate(dyn, vector, y0)
         result = lx.RESULTS.where(capped, lx.RESULTS.max_steps_reached, lx.RESULTS.successful)
@@ -151,7 +152,7 @@ def _iterate(static, dyn, b, y0):
     return y, k, rel, capped
 
 
-def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=None, anorm=None):
+def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=None, anorm=None, vmap="auto"):
     """Solve ``A y = b`` for a symmetric positive definite, matrix-free ``apply``.
 
     Stops at ``||b - A y|| <= max(rtol ||b||, atol, 4 eps (anorm ||y|| + ||b||))`` (L2 norms; ``atol``
@@ -161,8 +162,11 @@ def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=N
     the iteration stopped at ``max_steps`` short of the tolerance; the answer is then returned as it
     stands, never raised on, so a jitted rollout keeps going and the caller decides). The
     preconditioner and warm start shape the iteration only, not the answer, so they are held out of
-    differentiation (lineax requires that of its options).
+    differentiation (lineax requires that of its options). ``vmap`` (one of ``VMAP_MODES``) says
+    how a vmapped solve runs: its members one after another or in one loop.
     """
+    if vmap not in VMAP_MODES:
+        raise ValueError(f"solve_spd: vmap must be one of {VMAP_MODES}, got {vmap!r}")
     struct = jax.ShapeDtypeStruct(b.shape, b.dtype)
     tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
     op = lx.FunctionLinearOperator(apply, struct, tags)
@@ -177,6 +181,6 @@ def solve_spd(apply, b, *, rtol, max_steps, preconditioner=None, y0=None, atol=N
         options["anorm"] = jnp.asarray(anorm, b.dtype)
     dyn, static = eqx.partition(options, eqx.is_array)
     options = eqx.combine(lax.stop_gradient(dyn), static)
-    sol = lx.linear_solve(op, b, PCG(rtol=rtol, max_steps=max_steps), options=options, throw=False)
+    sol = lx.linear_solve(op, b, PCG(rtol=rtol, max_steps=max_steps, vmap=vmap), options=options, throw=False)
     stats = dict(sol.stats, converged=sol.result == lx.RESULTS.successful)
     return sol.value, stats

@@ -25,8 +25,9 @@ import jax.numpy as jnp
 
 from ..boundary import Boundaries, boundary_face_mask, closed_box, is_closed, pad_cells, pad_pressure
 from ..grid import Grid, cell_gradient, cells_to_faces, divergence
+from ..settings import check, setting
 from . import multigrid
-from .pcg import solve_spd
+from .pcg import VMAP_MODES, solve_spd
 
 # The absolute residual floor of the pressure solve, in units of eps |flux|_max / dx sqrt(N_fluid).
 # Measured on projected (divergence-free) fields in float32 at 128^2 and 64^3, CG stalls at
@@ -46,25 +47,21 @@ class PressureConfig:
         preconditioner: ``"multigrid"`` (a geometric V-cycle), ``"jacobi"`` or ``"none"``.
         smoothing: multigrid smoother sweeps (red-black Gauss-Seidel) before and after each
             coarse correction.
+        vmap: how a vmapped solve (``jax.jacfwd``'s tangents, a batch of scenes) runs:
+            ``"sequential"`` (its members one after another), ``"batched"`` (one loop until the
+            slowest member converges) or ``"auto"`` (sequential on the CPU, where it was faster).
+            The implicit diffusion and viscosity solves follow it too.
     """
 
-    rtol: float = 1e-5
-    max_iterations: int = 500
-    preconditioner: str = "multigrid"
-    smoothing: int = 2
+    rtol: float = setting(1e-5, low=0.0, high=1.0, low_open=True, high_open=True)
+    # bounded so that a slip of a few zeros is refused at once rather than a solve that never ends
+    max_iterations: int = setting(500, low=1, high=100_000)
+    preconditioner: str = setting("multigrid", choices=("multigrid", "jacobi", "none"))
+    smoothing: int = setting(2, low=1, high=100)
+    vmap: str = setting("auto", choices=VMAP_MODES)
 
     def __post_init__(self):
-        if not 0 < self.rtol < 1:
-            raise ValueError(f"PressureConfig.rtol must be in (0, 1), got {self.rtol!r}")
-        if self.max_iterations < 1:
-            raise ValueError(f"PressureConfig.max_iterations must be >= 1, got {self.max_iterations!r}")
-        if not (isinstance(self.smoothing, int) and self.smoothing >= 1):
-            raise ValueError(f"PressureConfig.smoothing must be an integer >= 1, got {self.smoothing!r}")
-        if self.preconditioner not in ("multigrid", "jacobi", "none"):
-            raise ValueError(
-                "PressureConfig.preconditioner must be 'multigrid', 'jacobi' or 'none', "
-                f"got {self.preconditioner!r}"
-            )
+        check(self)
 
 
 def fluid_fractions(grid: Grid, bcs: Boundaries, solid_phi: jnp.ndarray | None, dtype):
@@ -189,6 +186,7 @@ def project(
         preconditioner=precond,
         atol=jax.lax.stop_gradient(atol),
         anorm=jax.lax.stop_gradient(anorm),
+        vmap=config.vmap,
     )
     u = subtract_gradient(u_star, dq * fluid, grid, bcs, fractions, u_solid)
     return u, (q0 + dq) * fluid, stats

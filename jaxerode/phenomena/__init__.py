@@ -13,11 +13,3 @@ def sampling_length(config, grid) -> float:
     if getattr(config, "distance_m", None) is not None:
         return float(config.distance_m)
     return config.distance * grid.min_spacing
-
-
-def check_distance(config, name: str) -> None:
-    """Raise ``ValueError`` unless ``distance`` (and ``distance_m``, when set) is positive."""
-    if not config.distance > 0:
-        raise ValueError(f"{name}.distance must be positive, got {config.distance!r}")
-    if config.distance_m is not None and not config.distance_m > 0:
-        raise ValueError(f"{name}.distance_m must be positive, got {config.distance_m!r}")

@@ -47,7 +47,8 @@ from jaxtyping import Array, Float
 
 from .. import bodies as solid
 from ..grid import Grid
-from . import check_distance, sampling_length
+from ..settings import Constant, check, setting
+from . import sampling_length
 from .sediment import sample_cells, splat_cells
 
 
@@ -62,15 +63,14 @@ class Reaction:
         temperature: the temperature field (absolute units), or None for a fixed ``T``.
     """
 
-    acid: str = "acid"
-    acid_per_metal: float = 2.0
+    acid: str = setting("acid")
+    acid_per_metal: float = setting(2.0, low=0.0, low_open=True)
     products: tuple[tuple[str, float], ...] = (("gas", 1.0),)
-    temperature: str | None = "temperature"
+    temperature: str | None = setting("temperature", optional=True)
 
     def __post_init__(self):
         object.__setattr__(self, "products", tuple((str(f), float(n)) for f, n in self.products))
-        if not self.acid_per_metal > 0:
-            raise ValueError(f"Reaction.acid_per_metal must be positive, got {self.acid_per_metal!r}")
+        check(self)
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -93,16 +93,39 @@ class AcidConfig:
     """
 
     reaction: Reaction = Reaction()
-    distance: float = 1.0
-    band: float = 3.0
-    etch_width: float = 1.5
-    distance_m: float | None = None
+    distance: float = setting(1.0, low=0.0, low_open=True)
+    band: float = setting(3.0, low=0.0, low_open=True)
+    etch_width: float = setting(1.5, low=0.0, low_open=True)
+    distance_m: float | None = setting(None, kind="float", low=0.0, low_open=True)
 
     def __post_init__(self):
-        check_distance(self, "AcidConfig")
-        for name in ("band", "etch_width"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"AcidConfig.{name} must be positive, got {getattr(self, name)!r}")
+        check(self)
+
+
+# The per-body constants (``bodies[i].acid``; fit-able as ``bodies.<body>.acid.<key>``).
+BODY_CONSTANTS = {
+    "A": Constant(None, low=0.0, unit="length/time", transform="log", fit_range=(1e-12, 1e12)),
+    "B": Constant(0.0, low=0.0, unit="temperature", transform="log", fit_range=(1.0, 1e6)),
+    "molar_mass": Constant(
+        1.0, low=0.0, low_open=True, unit="mass/mole", transform="log", fit_range=(1e-4, 1e3), off=1.0
+    ),
+    "etch": Constant(0.0, low=0.0, high=0.5, transform="bounded", fit_range=(0.0, 0.5)),
+}
+# The reaction's own constants (``[acid]``; fit-able as ``acid.<key>``).
+CONSTANTS = {
+    "heat": Constant(0.0, unit="energy/mole"),
+    "heat_capacity": Constant(
+        1.0,
+        low=0.0,
+        low_open=True,
+        unit="energy/(volume temperature)",
+        transform="log",
+        fit_range=(1e-3, 1e9),
+    ),
+    "temperature": Constant(
+        300.0, low=0.0, low_open=True, unit="temperature", transform="log", fit_range=(1.0, 1e5)
+    ),
+}
 
 
 class AcidParams(eqx.Module):
@@ -130,16 +153,17 @@ class AcidParams(eqx.Module):
 
 def make_params(
     capacity: int,
-    A=0.0,
-    B=0.0,
-    molar_mass=1.0,
-    etch=0.0,
-    heat=0.0,
-    heat_capacity=1.0,
-    temperature=300.0,
+    A=BODY_CONSTANTS["A"].off,
+    B=BODY_CONSTANTS["B"].default,
+    molar_mass=BODY_CONSTANTS["molar_mass"].default,
+    etch=BODY_CONSTANTS["etch"].default,
+    heat=CONSTANTS["heat"].default,
+    heat_capacity=CONSTANTS["heat_capacity"].default,
+    temperature=CONSTANTS["temperature"].default,
     dtype=None,
 ) -> AcidParams:
-    """AcidParams with ``A``, ``B``, ``molar_mass`` and ``etch`` broadcast to ``capacity`` bodies."""
+    """AcidParams with ``A``, ``B``, ``molar_mass`` and ``etch`` broadcast to ``capacity`` bodies
+    (the defaults are ``BODY_CONSTANTS``' and ``CONSTANTS``'; ``A`` 0: inert)."""
     dtype = jnp.result_type(float) if dtype is None else dtype
 
     def per_body(v, name):

@@ -27,6 +27,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ..boundary import Boundaries
 from ..fluid.advect import velocity_sampler
 from ..grid import Grid
+from ..settings import Constant, check, setting
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,20 +42,18 @@ class BubbleConfig:
         seed: PRNG seed of the birth positions.
     """
 
-    gas: str = "gas"
-    capacity: int = 4096
-    gas_per_bubble: float = 1e-4
-    births_per_step: int = 64
-    seed: int = 0
+    gas: str = setting("gas")
+    capacity: int = setting(4096, low=1, high=2**24)
+    gas_per_bubble: float = setting(1e-4, low=0.0, low_open=True)
+    births_per_step: int = setting(64, low=1, high=2**20)
+    seed: int = setting(0, low=0)
 
     def __post_init__(self):
-        if self.capacity < 1 or self.births_per_step < 1:
-            raise ValueError(
-                f"BubbleConfig.capacity and births_per_step must be >= 1, got {self.capacity!r}, "
-                f"{self.births_per_step!r}"
-            )
-        if not self.gas_per_bubble > 0:
-            raise ValueError(f"BubbleConfig.gas_per_bubble must be positive, got {self.gas_per_bubble!r}")
+        check(self)
+
+
+# The bubbles' constant (``[bubbles]``; ``Params.bubble_rise_speed``).
+CONSTANTS = {"rise_speed": Constant(0.1, low=0.0, unit="length/time")}
 
 
 class Bubbles(eqx.Module):

@@ -36,7 +36,8 @@ from .. import bodies as solid
 from ..boundary import Boundaries
 from ..fluid.advect import velocity_sampler
 from ..grid import Grid
-from . import check_distance, sampling_length
+from ..settings import Constant, check, setting
+from . import sampling_length
 
 SHEAR = ("tangential", "full")
 
@@ -53,20 +54,26 @@ class ErosionConfig:
         smooth: width of the softplus that replaces ``max(tau - tau_c, 0)`` (stress); 0 is exact.
     """
 
-    shear: str = "tangential"
-    distance: float = 1.0
-    band: float = 3.0
-    smooth: float = 0.0
-    distance_m: float | None = None
+    shear: str = setting("tangential", choices=SHEAR)
+    distance: float = setting(1.0, low=0.0, low_open=True)
+    band: float = setting(3.0, low=0.0, low_open=True)
+    smooth: float = setting(0.0, low=0.0)
+    distance_m: float | None = setting(None, kind="float", low=0.0, low_open=True)
 
     def __post_init__(self):
-        if self.shear not in SHEAR:
-            raise ValueError(f"ErosionConfig.shear must be one of {SHEAR}, got {self.shear!r}")
-        check_distance(self, "ErosionConfig")
-        if not self.band > 0:
-            raise ValueError(f"ErosionConfig.band must be positive, got {self.band!r}")
-        if self.smooth < 0:
-            raise ValueError(f"ErosionConfig.smooth must be >= 0, got {self.smooth!r}")
+        check(self)
+
+
+# The per-body constants (``bodies[i].erosion``; fit-able as ``bodies.<body>.erosion.<key>``).
+CONSTANTS = {
+    "k": Constant(None, low=0.0, unit="(length/time)/stress^a", transform="log", fit_range=(1e-9, 1e2)),
+    "K": Constant(
+        1.0, low=0.0, low_open=True, unit="stress time^m", transform="log", fit_range=(1e-6, 1e6), off=1.0
+    ),
+    "m": Constant(0.5, low=0.0, low_open=True, transform="log", fit_range=(0.05, 3.0), off=0.5),
+    "a": Constant(1.0, low=0.0, low_open=True, transform="log", fit_range=(0.2, 5.0), off=1.0),
+    "tau_c": Constant(0.0, low=0.0, unit="stress", transform="log", fit_range=(1e-4, 1e4)),
+}
 
 
 class ErosionParams(eqx.Module):
@@ -87,8 +94,18 @@ class ErosionParams(eqx.Module):
     a: Float[Array, " b"]
 
 
-def make_params(capacity: int, shape, k=0.0, tau_c=0.0, K=1.0, m=0.5, a=1.0, dtype=None) -> ErosionParams:
-    """ErosionParams broadcast to ``capacity`` bodies of grid ``shape`` (scalars, per body, or maps)."""
+def make_params(
+    capacity: int,
+    shape,
+    k=CONSTANTS["k"].off,
+    tau_c=CONSTANTS["tau_c"].default,
+    K=CONSTANTS["K"].default,
+    m=CONSTANTS["m"].default,
+    a=CONSTANTS["a"].default,
+    dtype=None,
+) -> ErosionParams:
+    """ErosionParams broadcast to ``capacity`` bodies of grid ``shape`` (scalars, per body, or
+    maps); the defaults are ``CONSTANTS``' (``k`` 0: nothing erodes)."""
     dtype = jnp.result_type(float) if dtype is None else dtype
     shape = tuple(shape)
 

@@ -29,16 +29,19 @@ mu (mass / (length time)), gravity length/time^2.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .. import bodies as solid
 from ..boundary import Boundaries
 from ..grid import Grid, divergence, take
-from . import check_distance, sampling_length
+from ..settings import Constant, check, defaults, setting
+from . import sampling_length
 
 HINDERED = ("paper", "richardson_zaki")
 
@@ -59,19 +62,35 @@ class SedimentConfig:
             conserved exactly) rather than with ``Config.advection`` (not conservative).
     """
 
-    field: str = "sediment"
-    hindered: str = "paper"
+    field: str = setting("sediment")
+    hindered: str = setting("paper", choices=HINDERED)
     ground: tuple[int, ...] = ()
-    exchange: bool = True
-    distance: float = 1.0
-    conservative: bool = True
-    distance_m: float | None = None
+    exchange: bool = setting(True)
+    distance: float = setting(1.0, low=0.0, low_open=True)
+    conservative: bool = setting(True)
+    distance_m: float | None = setting(None, kind="float", low=0.0, low_open=True)
 
     def __post_init__(self):
         object.__setattr__(self, "ground", tuple(int(i) for i in self.ground))
-        if self.hindered not in HINDERED:
-            raise ValueError(f"SedimentConfig.hindered must be one of {HINDERED}, got {self.hindered!r}")
-        check_distance(self, "SedimentConfig")
+        check(self)
+
+
+# The settling constants (``[sediment]``; fit-able as ``sediment.<key>``): fine sand in water, SI
+# units, and the paper's c_max and n.
+CONSTANTS = {
+    "radius": Constant(1e-4, low=0.0, low_open=True, unit="length", transform="log", fit_range=(1e-7, 1e-1)),
+    "particle_density": Constant(
+        2650.0, low=0.0, low_open=True, unit="mass/length^3", transform="log", fit_range=(1.0, 1e5)
+    ),
+    "fluid_density": Constant(
+        1000.0, low=0.0, low_open=True, unit="mass/length^3", transform="log", fit_range=(1e-2, 1e5)
+    ),
+    "viscosity": Constant(
+        1e-3, low=0.0, low_open=True, unit="mass/(length time)", transform="log", fit_range=(1e-7, 1e3)
+    ),
+    "c_max": Constant(0.7, low=0.0, high=1.0, low_open=True, transform="bounded", fit_range=(0.0, 1.0)),
+    "n": Constant(5.0, low=0.0, low_open=True, transform="log", fit_range=(0.1, 20.0)),
+}
 
 
 class SedimentParams(eqx.Module):
@@ -94,21 +113,15 @@ class SedimentParams(eqx.Module):
     n: Float[Array, ""]
 
 
-def make_params(
-    radius=1e-4, particle_density=2650.0, fluid_density=1000.0, viscosity=1e-3, c_max=0.7, n=5.0, dtype=None
-) -> SedimentParams:
-    """SedimentParams (defaults: fine sand in water, SI units; the paper's c_max and n)."""
+def make_params(dtype=None, **values) -> SedimentParams:
+    """SedimentParams from ``values`` (``radius``, ``particle_density``, ``fluid_density``,
+    ``viscosity``, ``c_max``, ``n``; the rest ``CONSTANTS``' defaults: fine sand in water)."""
     dtype = jnp.result_type(float) if dtype is None else dtype
-    vals = dict(
-        radius=radius,
-        particle_density=particle_density,
-        fluid_density=fluid_density,
-        viscosity=viscosity,
-        c_max=c_max,
-        n=n,
-    )
+    for k in values:
+        if k not in CONSTANTS:
+            raise TypeError(f"sediment.make_params: unknown constant {k!r}; known: {', '.join(CONSTANTS)}")
     out = {}
-    for k, v in vals.items():
+    for k, v in {**defaults(CONSTANTS), **values}.items():
         a = jnp.asarray(v, dtype)
         if a.shape != ():
             raise ValueError(f"sediment.{k} must be a number, got shape {a.shape}")
@@ -262,3 +275,44 @@ def exchange_mass(
     points, _ = solid.surface_points(after, sampling_length(config, grid))
     gained = splat_cells(lost, grid, points, S.dtype)
     return S + gained / grid.cell_volume
+
+
+def boundary_fluxes(host, config, params) -> tuple[float, float]:
+    """The suspended sediment's mass flow (mass/s, mass/(length s) in 2D) through the domain's sides
+    at this instant: ``(into the domain through the inflows, out through the open sides)``.
+
+    An inflow carries its ``values`` entry for the field at the boundary faces' normal velocity; an
+    open side carries the next cell's concentration at the outward velocity (inflow through an open
+    side counts as negative outflow), plus the settling flux ``S u_s`` where gravity points out of it.
+    Host side (NumPy), for the summary: ``host`` is a State on the host, ``config`` and ``params``
+    the run's Config and Params.
+    """
+    sed, g = config.sediment, config.grid
+    S = np.asarray(host.scalars[sed.field], np.float64)
+    gravity = np.asarray(params.gravity, np.float64)
+    gnorm = float(np.linalg.norm(gravity)) or 1.0
+    into = out = 0.0
+    for a in range(g.ndim):
+        if g.periodic[a]:
+            continue
+        area = math.prod(h for b, h in enumerate(g.spacing) if b != a)
+        u = np.asarray(host.u[a], np.float64)
+        for end, side in enumerate(config.boundaries[a]):
+            face = np.take(u, -1 if end else 0, axis=a)
+            inward = -face if end else face  # normal velocity into the domain
+            if side.kind == "inflow":
+                value = dict(side.values).get(sed.field, 0.0)
+                into += float(np.sum(value * inward)) * area
+            elif side.kind == "open":
+                cell = np.take(S, -1 if end else 0, axis=a)
+                out -= float(np.sum(cell * inward)) * area
+                down = gravity[a] / gnorm
+                if (down > 0) == bool(end) and down != 0:
+                    w = np.asarray(
+                        settling_speed(
+                            jnp.asarray(cell), jnp.asarray(gravity), params.sediment, sed.hindered
+                        ),
+                        np.float64,
+                    )
+                    out += float(np.sum(cell * w)) * abs(down) * area
+    return into, out
