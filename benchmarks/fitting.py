@@ -350,7 +350,7 @@ def coverage(seeds: int, max_steps: int) -> dict:
 def _run_scene(folder: str, raw: dict):
     """``jaxerode run`` of the scene dict ``raw`` in ``folder``: the parsed scene and the run's folder."""
     from fitting import report
-    from jaxerode import cli
+    from jaxerode import _cli as cli
     from jaxerode import scene as sc
 
     path = os.path.join(folder, "scene.toml")

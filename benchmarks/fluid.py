@@ -295,7 +295,7 @@ def run_jaxerode_grad(spec, args) -> dict:
 
         fns = {"forward": jax.jit(forward), "grad": jax.jit(jax.grad(loss, argnums=(0, 1)))}
         if key == "this":
-            mode = je.world.checkpoint_plan(cfg, state, n)[0]
+            mode = je.checkpoint_plan(cfg, state, n)[0]
             # the same gradient with each chunk of steps recomputed (checkpoint="chunk"), timed alongside
             fns["grad_chunk"] = jax.jit(jax.grad(functools.partial(loss, checkpoint="chunk"), argnums=(0, 1)))
         t0 = time.perf_counter()

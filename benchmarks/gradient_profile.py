@@ -144,7 +144,7 @@ def _one_step(scene, dt):
     import equinox as eqx
     import jax.numpy as jnp
 
-    from jaxerode import world
+    from jaxerode import _world as world
 
     step = functools.partial(world.step, config=scene.config)
     state = eqx.tree_at(lambda s: s.dt, scene.state, jnp.asarray(dt))
@@ -209,9 +209,9 @@ def parts(steps: int, rounds: int = 9) -> dict:
     import jaxerode as je
     from common import interleaved
     from jaxerode import bodies as solid
-    from jaxerode import world
-    from jaxerode.fluid import pressure
-    from jaxerode.phenomena import erosion as erosion_law
+    from jaxerode import _world as world
+    from jaxerode._fluid import pressure
+    from jaxerode._phenomena import erosion as erosion_law
 
     scene, dt = _flume(1, steps)
     params, cfg = scene.params, scene.config
@@ -309,8 +309,8 @@ def projection(scale: int, rounds: int = 15) -> dict:
 
     import jaxerode as je
     from common import interleaved
-    from jaxerode import world
-    from jaxerode.fluid import multigrid, pcg, pressure
+    from jaxerode import _world as world
+    from jaxerode._fluid import multigrid, pcg, pressure
 
     scene, dt = _flume(scale, 20)
     cfg, params = scene.config, scene.params

@@ -92,7 +92,7 @@ def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
     import jax.numpy as jnp
 
     from jaxerode import bodies, levelset, meshes
-    from jaxerode.grid import Grid
+    from jaxerode._grid import Grid
 
     load = load_avg()
     phi_np = solid(shape)

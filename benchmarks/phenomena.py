@@ -87,9 +87,9 @@ def build(case: str, frozen: bool):
 
     import jaxerode as je
     from jaxerode import bodies as B
-    from jaxerode.phenomena import acid as A
-    from jaxerode.phenomena import erosion as E
-    from jaxerode.phenomena import sediment as S
+    from jaxerode._phenomena import acid as A
+    from jaxerode._phenomena import erosion as E
+    from jaxerode._phenomena import sediment as S
 
     def cells(shape, h, origin=None):
         origin = origin or (0.0,) * len(shape)

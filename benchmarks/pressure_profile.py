@@ -45,7 +45,7 @@ def capture_problem(n, ndim, warmup, advection="semi_lagrangian"):
     import jax
 
     import jaxerode as je
-    from jaxerode import world
+    from jaxerode import _world as world
 
     spec = {"n": n, "ndim": ndim, "advection": advection}
     cfg, params, state = bench.jaxerode_setup(spec)
@@ -96,8 +96,8 @@ def profile(n, ndim, args):
     import jax.numpy as jnp
 
     import jaxerode as je
-    from jaxerode.boundary import is_closed
-    from jaxerode.fluid import multigrid, pressure
+    from jaxerode._boundary import is_closed
+    from jaxerode._fluid import multigrid, pressure
 
     cfg, params, state, pargs = capture_problem(n, ndim, args.warmup)
     u, g, bcs, fractions, u_solid, q0, pcfg = pargs
@@ -136,7 +136,7 @@ def compare_variants(pargs, args):
 
     import jax
 
-    from jaxerode.fluid import multigrid, pressure
+    from jaxerode._fluid import multigrid, pressure
 
     u, g, bcs, fractions, u_solid, q0, pcfg = pargs
     original = multigrid.vcycle_preconditioner
@@ -188,7 +188,7 @@ def compare_checkout(pargs, args):
     import numpy as np
     from jax import lax
 
-    from jaxerode.fluid import pressure
+    from jaxerode._fluid import pressure
 
     other, other_version = _load_other(os.path.abspath(args.against))
     u, g, bcs, fractions, u_solid, q0, pcfg = pargs

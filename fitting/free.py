@@ -1,6 +1,6 @@
 """Free parameters named by their scene path, with ranges and transforms that keep them valid.
 
-A free parameter is a constant (or a whole map) of ``jaxerode.world.Params`` picked by the key
+A free parameter is a constant (or a whole map) of ``jaxerode.Params`` picked by the key
 path a user writes in a scene file: ``bodies.rock.erosion.k``, ``acid.B``, ``sediment.radius``,
 ``bodies.rock.erosion.tau_c_map``. The optimiser works on an unconstrained vector ``theta``; each
 parameter maps its slice of ``theta`` to physical units through its transform:
@@ -36,9 +36,10 @@ import numpy as np
 
 from jaxerode import laws
 from jaxerode import scene as sc
-from jaxerode.phenomena import acid as acid_law
-from jaxerode.phenomena import sediment as sediment_law
-from jaxerode.world import FIELD_CONSTANTS, FLUID_CONSTANTS, Params
+from jaxerode._phenomena import acid as acid_law
+from jaxerode._phenomena import sediment as sediment_law
+from jaxerode import Params
+from jaxerode._world import FIELD_CONSTANTS, FLUID_CONSTANTS
 
 TRANSFORMS = ("log", "bounded", "linear")
 
@@ -50,7 +51,7 @@ def _spec(c) -> tuple:
 
 # The built-in per-body laws, whose constants live in Params.<law> (a registered law's in Params.laws).
 _BUILT_IN_BODY_LAWS = ("erosion", "acid")
-# Fit-only entries beside the declared constants (jaxerode.settings.Constant, in each law's module).
+# Fit-only entries beside the declared constants (jaxerode._settings.Constant, in each law's module).
 _EXTRA = {
     "erosion": {
         # Unbounded by default: in 60 L-BFGS steps a range (1e-4..1e4 or 1e-2..1e3 Pa) lowered the

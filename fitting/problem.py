@@ -9,7 +9,7 @@ the fit's rollout is that run's, so a frame the run wrote is matched to round-of
 move a bound (the settling radius, an erosion or acid rate) change the plan: :meth:`Problem.replan`
 finds it again between solver iterations, outside differentiation, and a plan of more steps than
 the compiled rollout holds recompiles it with room to spare. By default no step is recomputed where all the steps' intermediates fit
-``jaxerode.world.AUTO_BYTES``; past that each segment is checkpointed every ``chunk`` steps, so
+``jaxerode._world.AUTO_BYTES``; past that each segment is checkpointed every ``chunk`` steps, so
 reverse-mode memory grows with ``steps / chunk + chunk`` states rather than ``steps``. It runs
 under ``jax.jvp`` (forward mode, what Gauss-Newton and Levenberg-Marquardt linearise with by
 default) and ``jax.grad`` (reverse mode, for maps with many entries). Everything here is the
@@ -30,8 +30,8 @@ import numpy as np
 import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import scene as sc
-from jaxerode import timestep, world
-from jaxerode.world import CHECKPOINTS, choices
+from jaxerode import timestep, _world as world
+from jaxerode._world import CHECKPOINTS, choices
 
 from . import losses
 from .free import Parameters, parameters
@@ -119,8 +119,8 @@ class Problem(_Objective):
         chunk: checkpoint every ``chunk`` steps (default ``sqrt(steps)``; unused with ``"none"``).
         checkpoint: ``"chunk"``, ``"step"``, ``"none"`` (no step recomputed, reverse-mode memory
             growing with the steps; see ``jaxerode.rollout``) or ``"auto"``: ``"none"`` where
-            all the steps' intermediates fit in ``jaxerode.world.AUTO_BYTES``, else ``"chunk"``
-            where a chunk's do, else ``"step"`` (by ``jaxerode.world.step_bytes``' estimate).
+            all the steps' intermediates fit in ``jaxerode._world.AUTO_BYTES``, else ``"chunk"``
+            where a chunk's do, else ``"step"`` (by ``jaxerode._world.step_bytes``' estimate).
         dt: the step (s); default ``fixed_dt(scene)``.
         regularisers: penalties on free maps.
         samples: points per pixel ray of a 3D silhouette.

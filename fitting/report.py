@@ -14,10 +14,10 @@ import skimage.io
 
 from jaxerode import meshes, outputs
 from jaxerode import scene as sc
-from jaxerode.files import atomic_write
+from jaxerode._files import atomic_write
 
 # ---------------------------------------------------------------------------------------------
-# Atomic files (``jaxerode.files.atomic_write``).
+# Atomic files (``jaxerode._files.atomic_write``).
 
 
 def write_json(path: str, data: dict) -> None:

@@ -25,7 +25,7 @@ import trimesh
 
 from jaxerode import meshes
 from jaxerode.bodies import Bodies
-from jaxerode.grid import Grid
+from jaxerode import Grid
 
 MESH_EXTENSIONS = (".obj", ".stl", ".ply", ".glb", ".off")
 FIELD_EXTENSIONS = (".npy", ".npz")
@@ -369,7 +369,7 @@ def _in_box(points, bodies: Bodies, slot: int) -> np.ndarray:
 
 
 def body_grid(bodies: Bodies, slot: int) -> Grid:
-    """The body's own grid (local length units) of slot ``slot``, as a :class:`~jaxerode.grid.Grid`."""
+    """The body's own grid (local length units) of slot ``slot``, as a :class:`~jaxerode.Grid`."""
     slot = _check_slot(bodies, slot, "body_grid")
     return Grid(
         bodies.shape,

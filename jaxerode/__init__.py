@@ -6,26 +6,40 @@ in docstrings refer to that paper.
 The public API is what this module exports (``__all__``) and the submodules it names: ``bodies``,
 ``laws`` (surface laws), ``levelset``, ``timestep`` (stability bounds and substep plans),
 ``outputs`` (what a run writes), ``simulate`` (the outer loop), ``scene`` (the scene format) and
-``meshes`` (imported on first use: it needs scikit-image and trimesh). Other modules are internal and may change without notice.
+``meshes`` (imported on first use: it needs scikit-image and trimesh). The modules whose names
+start with an underscore (``_world``, ``_grid``, ``_fluid``, ``_phenomena``, ...) are internal, as
+in the JAX libraries: what they hold that users need is exported here, and the rest may change
+without notice.
 """
 
 from . import bodies, laws, levelset, outputs, scene, simulate, timestep
 from .bodies import Bodies, BodySettings, add_body, mass_properties
-from .boundary import Side, closed_box, periodic_box
-from .cache import use_compile_cache
-from .fluid.pressure import PressureConfig
-from .frame import Frame
-from .grid import Grid
+from ._boundary import Side, closed_box, periodic_box
+from ._cache import use_compile_cache
+from ._fluid.pressure import PressureConfig
+from ._frame import Frame
+from ._grid import Grid
 from .outputs import OutputError, OutputFolder, colormap, preview_image
-from .phenomena.acid import AcidConfig, Reaction
-from .phenomena.bubbles import BubbleConfig
-from .phenomena.erosion import ErosionConfig
-from .phenomena.sediment import SedimentConfig
+from ._phenomena.acid import AcidConfig, Reaction
+from ._phenomena.bubbles import BubbleConfig
+from ._phenomena.erosion import ErosionConfig
+from ._phenomena.sediment import SedimentConfig
 from .scene import Scene, SceneError, load_scene
-from .shapes import Obstacle
+from ._shapes import Obstacle
 from .simulate import SimulationError, run
 from .timestep import Plan, Schedule, plan
-from .world import Config, Params, ScalarField, State, make_params, make_state, make_step, rollout, step
+from ._world import (
+    Config,
+    Params,
+    ScalarField,
+    State,
+    checkpoint_plan,
+    make_params,
+    make_state,
+    make_step,
+    rollout,
+    step,
+)
 
 __all__ = [
     "AcidConfig",
@@ -53,6 +67,7 @@ __all__ = [
     "State",
     "add_body",
     "bodies",
+    "checkpoint_plan",
     "closed_box",
     "colormap",
     "laws",

@@ -8,7 +8,7 @@ Each body keeps, in its own local coordinates,
   material;
 * a grid: ``spacing`` and ``origin`` (local length), with cell ``i`` centred at
   ``origin + (i + 1/2) spacing``, independent of the fluid grid and often finer (paper Figure 3);
-* a :class:`~jaxerode.frame.Frame` that places the grid in the world, and a rigid velocity
+* a :class:`~jaxerode.Frame` that places the grid in the world, and a rigid velocity
   (``velocity`` of the frame origin and ``angular_velocity`` about it, equation 6).
 
 All bodies of a simulation live in one :class:`Bodies` as stacked arrays with a ``capacity`` and
@@ -34,8 +34,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import levelset
-from .frame import Frame, rotation_matrix
-from .settings import check, setting
+from ._frame import Frame, rotation_matrix
+from ._settings import check, setting
 
 # phi of an empty slot and of points far outside every body (world length units, large but finite
 # so that min-reductions and their derivatives stay finite).
@@ -443,7 +443,7 @@ def mass_properties(bodies: Bodies, method: str = "smooth", width: float = 1.0) 
 
 @dataclasses.dataclass(frozen=True)
 class BodySettings:
-    """Static settings of the bodies in a simulation (part of :class:`~jaxerode.world.Config`).
+    """Static settings of the bodies in a simulation (part of :class:`~jaxerode.Config`).
 
     Attributes:
         capacity: slots in the stack (bodies beyond it need a new compilation).

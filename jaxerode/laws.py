@@ -1,7 +1,7 @@
 """Surface laws: what moves the bodies' surfaces and trades mass with the fluid, as one list.
 
 A surface law is a small static object (a frozen dataclass, hashable, so it can sit in the
-static :class:`~jaxerode.world.Config`) with up to four parts, each a pure JAX function of a
+static :class:`~jaxerode.Config`) with up to four parts, each a pure JAX function of a
 :class:`Surface` context:
 
 * ``normal_speed``: a normal speed ``(capacity, *body_shape)`` (world length/time, positive grows
@@ -10,7 +10,7 @@ static :class:`~jaxerode.world.Config`) with up to four parts, each a pure JAX f
 * ``exchange``: what the fields gain or lose for the material that moved (mass conservation);
 * ``record``: its per-frame entries in ``summary.json`` (host side).
 
-The step (:func:`jaxerode.world.step`), the stability bound (:func:`jaxerode.timestep.levelset_rates`,
+The step (:func:`jaxerode.step`), the stability bound (:func:`jaxerode.timestep.levelset_rates`,
 which sums the same speeds, so a law cannot escape it), the summary and ``fitting`` all iterate
 :func:`surface_laws`. Laws whose ``split`` is true take a split step of their own, in order (the
 acid's reaction: its exchange must match the metal it dissolved exactly); the others' speeds and
@@ -34,11 +34,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import bodies as solid
-from .phenomena import acid as acid_law
-from .phenomena import bubbles as bubble_law
-from .phenomena import erosion as erosion_law
-from .phenomena import sediment as sediment_law
-from .settings import Constant
+from ._phenomena import acid as acid_law
+from ._phenomena import bubbles as bubble_law
+from ._phenomena import erosion as erosion_law
+from ._phenomena import sediment as sediment_law
+from ._settings import Constant
 
 __all__ = [
     "Constant",
@@ -67,8 +67,8 @@ class Surface:
         bodies: the bodies (after their rigid motion).
         u: the MAC velocity at the end of the step's fluid stages (length/time).
         scalars: the fields by name.
-        params: the step's :class:`~jaxerode.world.Params`.
-        config: the step's :class:`~jaxerode.world.Config`.
+        params: the step's :class:`~jaxerode.Params`.
+        config: the step's :class:`~jaxerode.Config`.
         dt: the step (time).
         bubbles: the bubbles (or None).
     """

@@ -6,7 +6,7 @@ polylines for files and previews (:func:`marching_cubes`, :func:`export_mesh`, :
 :func:`write_svg`, :func:`draw_contours`).
 
 Coordinates: a body's grid is in the body's local coordinates (cell ``i`` centred at
-``origin + (i + 1/2) * spacing``); a :class:`~jaxerode.frame.Frame` places it in the world. Mesh
+``origin + (i + 1/2) * spacing``); a :class:`~jaxerode.Frame` places it in the world. Mesh
 vertices given to :func:`mesh_to_sdf` are local; the meshes and polylines that come out are in world
 coordinates. Signed distance: negative inside, positive outside, length units.
 """
@@ -22,8 +22,8 @@ import scipy.ndimage
 import skimage.measure
 import trimesh
 
-from .files import atomic_write
-from .grid import Grid
+from ._files import atomic_write
+from ._grid import Grid
 
 MESH_FORMATS = (".obj", ".stl", ".ply", ".glb")
 
@@ -572,7 +572,7 @@ def marching_cubes(phi, grid: Grid, frame=None, level: float = 0.0) -> trimesh.T
     """The surface ``phi = level`` of a 3D body field as a triangle mesh in world coordinates.
 
     ``phi`` (``grid.shape``, length units) lives at the cell centres of ``grid`` (the body's local
-    coordinates); ``frame`` (:class:`~jaxerode.frame.Frame`, identity if None) maps the vertices to
+    coordinates); ``frame`` (:class:`~jaxerode.Frame`, identity if None) maps the vertices to
     the world. Lewiner marching cubes (scikit-image, in float32), linear interpolation along cell
     edges, run only over the cubes whose corners straddle ``level`` (cropped to their bounding box,
     masked within it): about 15 ms for a sphere of 28 cells' radius on a 160 x 80 x 160 grid. A

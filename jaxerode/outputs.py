@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import bodies as solid
-from . import world
-from .files import atomic_write
-from .frame import Frame
-from .grid import Grid
+from . import _world as world
+from ._files import atomic_write
+from ._frame import Frame
+from ._grid import Grid
 from .laws import surface_laws
 from .scene import Scene, SceneError
 
@@ -542,7 +542,7 @@ class OutputFolder:
         raise OutputError(f"{self.path}: cannot take the lock {self._lock}")
 
     def _remove_temporaries(self) -> None:
-        """Temporary twins (``.tmp-*``, see :func:`jaxerode.files.atomic_write`) a killed run left."""
+        """Temporary twins (``.tmp-*``, see :func:`jaxerode._files.atomic_write`) a killed run left."""
         for d in (self.path, *(os.path.join(self.path, n) for n in OUTPUT_DIRS)):
             for tmp in glob.glob(os.path.join(d, ".tmp-*")):
                 os.remove(tmp)

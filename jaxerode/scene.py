@@ -36,23 +36,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import bodies as solid
-from . import boundary as bc
-from . import density as density_fields
-from . import laws, levelset, settings
-from . import shapes as prim
-from .fluid.pressure import PressureConfig
-from .frame import Frame, rotation_matrix
-from .grid import Grid
-from .phenomena import acid as acid_law
-from .phenomena import bubbles as bubble_law
-from .phenomena import erosion as erosion_law
-from .phenomena import sediment as sediment_law
-from .shapes import SHAPES, Obstacle
-from .errors import SceneError
-from .settings import check as check_settings
-from .settings import setting
+from . import _boundary as bc
+from . import _density as density_fields
+from . import laws, levelset, _settings as settings
+from . import _shapes as prim
+from ._fluid.pressure import PressureConfig
+from ._frame import Frame, rotation_matrix
+from ._grid import Grid
+from ._phenomena import acid as acid_law
+from ._phenomena import bubbles as bubble_law
+from ._phenomena import erosion as erosion_law
+from ._phenomena import sediment as sediment_law
+from ._shapes import SHAPES, Obstacle
+from ._errors import SceneError
+from ._settings import check as check_settings
+from ._settings import setting
 from .timestep import check_fixed_dt
-from .world import (
+from ._world import (
     FIELD_CONSTANTS,
     FLUID_CONSTANTS,
     Config,
@@ -343,7 +343,7 @@ _INHERIT = object()
 
 
 def range_parser(rng: settings.Range) -> Parser:
-    """The parser of a value in ``rng`` (a :class:`jaxerode.settings.Range`)."""
+    """The parser of a value in ``rng`` (a :class:`jaxerode._settings.Range`)."""
     if rng.kind == "bool":
         return boolean()
     if rng.kind == "str":
@@ -355,7 +355,7 @@ def range_parser(rng: settings.Range) -> Parser:
 
 def setting_key(cls, name: str, default: Any = _INHERIT) -> Key:
     """The scene key of setting ``name`` of the config dataclass ``cls``
-    (:func:`jaxerode.settings.setting`): its range, and its default unless ``default`` is given
+    (:func:`jaxerode._settings.setting`): its range, and its default unless ``default`` is given
     (a field without a default is required)."""
     if default is _INHERIT:
         default = settings.default_of(cls, name)
@@ -422,7 +422,7 @@ MAX_CELLS_PER_AXIS = 2**20  # fluid and body grids; the memory estimate bounds t
 MAX_FRAMES = 10**6  # time.frames and output.every
 MAX_SUBSTEPS = 10**6  # time.max_substeps: fluid steps per frame
 # The bounds of the keys that are settings of a config dataclass live on its fields
-# (jaxerode.settings.setting): fluid.pressure.*, solids.*, bubbles.*.
+# (jaxerode._settings.setting): fluid.pressure.*, solids.*, bubbles.*.
 MAX_PREVIEW_SIDE = 8192  # pixels per side of a preview drawn more than one pixel per cell
 # Names the output files and the NaN report use for themselves.
 RESERVED_NAMES = (
@@ -1209,7 +1209,7 @@ class Checked:
         ctx: the reading context (file name, dimension, field names, files read).
         top: the parsed sections by name (``top["time"]["frames"]``, ...).
         grid: the fluid grid.
-        scalars: the fields' :class:`~jaxerode.world.ScalarField` entries.
+        scalars: the fields' :class:`~jaxerode.ScalarField` entries.
         buoyancy: the ``[buoyancy]`` settings, defaults resolved.
         obstacles: the obstacles at rest.
         output: the output settings.
@@ -2034,7 +2034,7 @@ def evaluate_expression(text: str, variables: dict[str, np.ndarray], path: str =
 
 def _body_density(spec, grid: Grid, path, ctx) -> np.ndarray | float:
     """The density of a body at its cells (mass / world volume), from its ``density`` spec, by
-    :mod:`jaxerode.density` on the body's own ``grid`` (local coordinates)."""
+    :mod:`jaxerode._density` on the body's own ``grid`` (local coordinates)."""
     kind, value = spec
     if kind == "constant":
         return value

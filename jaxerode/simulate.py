@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import world
+from . import _world as world
 from .outputs import CHECKPOINT, OutputFolder, frame_record
 from .scene import Scene, check_time
 from .timestep import (

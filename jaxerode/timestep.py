@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from . import laws, levelset, world
-from .errors import SceneError
-from .phenomena import sediment as sediment_law
+from . import laws, levelset, _world as world
+from ._errors import SceneError
+from ._phenomena import sediment as sediment_law
 
 
 def _extent(ob) -> float:

@@ -11,7 +11,7 @@ import pytest
 import jaxerode as je
 from gradcheck import assert_matches_central_differences
 from jaxerode import bodies as B
-from jaxerode.phenomena import acid as A
+from jaxerode._phenomena import acid as A
 
 H = 1.0 / 64
 # fluid: x in [0, 0.25] (periodic), y in [0, 2]: a tall bath, because implicit diffusion counts a
@@ -289,7 +289,7 @@ def test_bubbles_born_in_proportion_to_gas_and_rise():
     """Bubbles (paper 7): one per gas_per_bubble moles produced (the remainder kept for later), born
     one fluid cell outside the surface, rising at the rise speed through still fluid, and gone once
     they leave the domain; the State carries them without touching the differentiable fields."""
-    from jaxerode.phenomena import bubbles as bub
+    from jaxerode._phenomena import bubbles as bub
 
     g = je.Grid((16, 32), 1.0 / 32, periodic=(True, False))
     sides = ((je.Side("periodic"), je.Side("periodic")), (je.Side(), je.Side("open")))

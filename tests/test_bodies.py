@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from jaxerode import bodies as B
-from jaxerode.frame import Frame
+from jaxerode._frame import Frame
 
 N = 64
 H = 2.0 / N
@@ -232,7 +232,7 @@ def test_mass_properties_of_a_loaded_mesh(tmp_path):
     """A mesh written to STL, loaded back, turned into a signed distance on a 64^3 body grid:
     volume and principal moments within 1% of trimesh's, centre of mass within a tenth of a cell."""
     from jaxerode import meshes
-    from jaxerode.grid import Grid
+    from jaxerode._grid import Grid
 
     mesh = trimesh.creation.capsule(height=0.8, radius=0.35, count=[64, 64])
     mesh.apply_transform(trimesh.transformations.rotation_matrix(0.4, [1.0, 1.0, 0.0]))

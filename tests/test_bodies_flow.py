@@ -10,9 +10,9 @@ import pytest
 
 import jaxerode as je
 from jaxerode import bodies as B
-from jaxerode.fluid.pressure import fluid_fractions, flux_divergence, project
-from jaxerode.frame import Frame
-from jaxerode.world import obstacle_fields
+from jaxerode._fluid.pressure import fluid_fractions, flux_divergence, project
+from jaxerode._frame import Frame
+from jaxerode._world import obstacle_fields
 
 NB = 24
 HB = 0.4 / NB
@@ -41,7 +41,7 @@ def test_projection_divergence_free_around_a_body(motion):
     fr = fluid_fractions(g, cfg.boundaries, phi, jnp.float64)
     key = jax.random.PRNGKey(1)
     u = tuple(jax.random.normal(jax.random.fold_in(key, a), g.face_shape(a)) for a in range(2))
-    u = je.boundary.fix_normal_velocity(u, g, cfg.boundaries)
+    u = je._boundary.fix_normal_velocity(u, g, cfg.boundaries)
     pc = je.PressureConfig(rtol=1e-9, max_iterations=2000)
     un, _, _stats = project(u, g, cfg.boundaries, fr, u_solid, jnp.zeros(g.shape), pc)
     div = flux_divergence(un, g, fr, u_solid)

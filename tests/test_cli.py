@@ -20,7 +20,7 @@ import pytest
 import skimage.io
 
 import jaxerode as je
-from jaxerode import cli, outputs, simulate, timestep
+from jaxerode import _cli as cli, outputs, simulate, timestep
 from jaxerode import scene as sc
 
 TINY = """
@@ -309,7 +309,7 @@ def test_bad_scene_prints_one_line_and_exits_2(tmp_path, monkeypatch, capsys):
 def test_bad_scene_in_a_subprocess_has_no_traceback(tmp_path):
     path = bad_scene(tmp_path)
     r = subprocess.run(
-        [sys.executable, "-m", "jaxerode.cli", "run", str(path), "--out", str(tmp_path / "o")],
+        [sys.executable, "-m", "jaxerode._cli", "run", str(path), "--out", str(tmp_path / "o")],
         capture_output=True,
         text=True,
         timeout=120,

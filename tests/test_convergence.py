@@ -10,8 +10,8 @@ import pytest
 
 import jaxerode as je
 from jaxerode import levelset
-from jaxerode.diffusion import diffuse_scalar
-from jaxerode.fluid.advect import advect_cells
+from jaxerode._diffusion import diffuse_scalar
+from jaxerode._fluid.advect import advect_cells
 
 
 def observed_order(sizes, errors) -> float:

@@ -10,7 +10,7 @@ import pytest
 import jaxerode as je
 from gradcheck import assert_matches_central_differences
 from jaxerode import bodies as B
-from jaxerode.phenomena import erosion as E
+from jaxerode._phenomena import erosion as E
 
 N = 32  # fluid cells per axis on the unit square
 NBX, NBY = 48, 24  # body grid: x in [-0.25, 1.25], y in [0, 0.75]

@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from jaxerode.files import atomic_write
+from jaxerode._files import atomic_write
 
 
 def _write(text):

@@ -322,7 +322,7 @@ def test_fit_command_writes_the_fitted_scene_report_and_pictures(tmp_path):
     file that parses and holds the recovered constant (1%), the JSON report and the pictures; a
     free name the scene lacks is a one-line error listing the names it has (status 2)."""
     from fitting import report
-    from jaxerode import cli
+    from jaxerode import _cli as cli
     from jaxerode import scene as sc
 
     raw = scenes.flume(steps=20)

@@ -160,7 +160,7 @@ def flume_run(tmp_path_factory):
     """A flume scene with CFL-chosen substeps (no time.dt), eroding at constants the examples
     never use, run by ``jaxerode run``."""
     from fitting import report
-    from jaxerode import cli
+    from jaxerode import _cli as cli
 
     folder = tmp_path_factory.mktemp("flume_run")
     raw = scenes.flume(steps=20)
@@ -228,7 +228,7 @@ def test_fit_command_takes_a_frame_file_and_reports_progress(flume_run, capsys):
     """``jaxerode fit`` with ``frame_NNNNN.npz:BODY`` and no time: it prints what it does from the
     start (loading, the target's time, compiling), then per iteration the loss, accepted or
     rejected and an ETA; ``--list-free`` names the constants with their ranges."""
-    from jaxerode import cli
+    from jaxerode import _cli as cli
 
     path, folder, _ = flume_run
     frame = folder / "run" / "frames" / "frame_00002.npz"

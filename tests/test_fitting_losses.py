@@ -14,7 +14,7 @@ import trimesh
 from fitting import losses as L
 from fitting import targets as T
 from jaxerode import bodies as B
-from jaxerode.frame import Frame
+from jaxerode._frame import Frame
 
 
 def _body(phi, spacing, origin, frame=None):

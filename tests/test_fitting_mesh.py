@@ -7,7 +7,7 @@ import pytest
 from fitting import report, scenes, solve
 from fitting.problem import Problem
 from fitting.targets import Target
-from jaxerode import cli
+from jaxerode import _cli as cli
 from jaxerode import scene as sc
 
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import jaxerode as je
-from jaxerode.boundary import fix_normal_velocity
-from jaxerode.fluid.pressure import fluid_fractions, flux_divergence, project
-from jaxerode.world import obstacle_fields
+from jaxerode._boundary import fix_normal_velocity
+from jaxerode._fluid.pressure import fluid_fractions, flux_divergence, project
+from jaxerode._world import obstacle_fields
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -136,8 +136,8 @@ def test_split_gauss_seidel_vcycle_is_the_masked_one_and_symmetric(case):
     """The sub-lattice Gauss-Seidel V-cycle equals the whole-grid one under colour masks (the same
     updates, half the work) and, assembled column by column in float64, is symmetric positive
     definite as PCG requires."""
-    from jaxerode.fluid import multigrid
-    from jaxerode.fluid.pressure import face_weights
+    from jaxerode._fluid import multigrid
+    from jaxerode._fluid.pressure import face_weights
 
     cfg = _case_config(**VCYCLE_CASES[case])
     g, bcs = cfg.grid, cfg.boundaries
@@ -255,8 +255,8 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
     tangent solves batched) equals one ``jax.jvp`` per tangent, and a vmap over operators of that
     ``jax.jacfwd`` (nested batches) each member's own. A Dirichlet-bounded Poisson operator with
     varying face weights, float64."""
-    from jaxerode.fluid import multigrid
-    from jaxerode.fluid.pcg import solve_spd
+    from jaxerode._fluid import multigrid
+    from jaxerode._fluid.pcg import solve_spd
 
     g = je.Grid((12, 10), 0.1)
     open_box = jnp.zeros(g.shape, bool).at[0].set(True)  # q = 0 on the first column: nonsingular

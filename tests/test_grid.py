@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 import jaxerode as je
-from jaxerode import grid as grid_module
-from jaxerode.boundary import fix_normal_velocity, pad_cells, pad_face
-from jaxerode.fluid.advect import velocity_on_layout
-from jaxerode.fluid.pressure import fluid_fractions, project
-from jaxerode.grid import (
+from jaxerode import _grid as grid_module
+from jaxerode._boundary import fix_normal_velocity, pad_cells, pad_face
+from jaxerode._fluid.advect import velocity_on_layout
+from jaxerode._fluid.pressure import fluid_fractions, project
+from jaxerode._grid import (
     cotangent_buffer,
     divergence,
     laplacian,
@@ -290,8 +290,8 @@ def test_one_solid_takes_its_velocity_everywhere_as_the_nearest_solid_rule_gives
     rule for several solids (the nearest one's velocity) gives the same field for two copies."""
     g = je.Grid((12, 10), 1.0 / 12)
     ob = je.Obstacle("sphere", centre=(0.45, 0.5), size=(0.2,), velocity=(0.3, -0.1), angular_velocity=2.0)
-    one = je.world.obstacle_fields(je.Config(g, obstacles=(ob,)), 0.1, jnp.float64)
-    two = je.world.obstacle_fields(je.Config(g, obstacles=(ob, ob)), 0.1, jnp.float64)
+    one = je._world.obstacle_fields(je.Config(g, obstacles=(ob,)), 0.1, jnp.float64)
+    two = je._world.obstacle_fields(je.Config(g, obstacles=(ob, ob)), 0.1, jnp.float64)
     for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two)):
         np.testing.assert_array_equal(a, b)
     assert float(jnp.max(jnp.abs(one[1][0]))) > 0.1  # the velocities are not all zero
@@ -303,7 +303,7 @@ def test_projection_with_kept_buffers_equals_the_plain_one():
     g = je.Grid((16, 16), 1.0 / 16)
     ob = je.Obstacle("sphere", centre=(0.45, 0.5), size=(0.2,), velocity=(0.3, 0.0))
     cfg = je.Config(g, boundaries=je.closed_box(2), obstacles=(ob,))
-    phi, u_solid = je.world.obstacle_fields(cfg, 0.1, jnp.float64)
+    phi, u_solid = je._world.obstacle_fields(cfg, 0.1, jnp.float64)
     fr = fluid_fractions(g, cfg.boundaries, phi, jnp.float64)
     u = tuple(jnp.sin(3.0 * jnp.arange(272.0).reshape(s)) for s in ((17, 16), (16, 17)))
     u = fix_normal_velocity(u, g, cfg.boundaries)
@@ -322,7 +322,7 @@ def test_projection_with_kept_buffers_equals_the_plain_one():
     # The buffers are kept: one loop for each level's coefficients (the finest shared by PCG's
     # operator and the V-cycle), and none without keep_buffers.
     loops = lambda keep: jax.jit(lambda c: run(keep, c)).lower(1.0).compile().as_text().count(" while(")
-    levels = len(je.fluid.multigrid.levels(g))
+    levels = len(je._fluid.multigrid.levels(g))
     assert loops(True) - loops(False) == levels
 
 
@@ -471,7 +471,7 @@ def test_nan_step_names_the_first_bad_step():
     dye = jnp.zeros(g.shape).at[3, 3].set(jnp.nan)
     state = je.make_state(cfg, scalars={"dye": dye}, dt=0.01)
     out = je.rollout(state, je.make_params(cfg), cfg, 3)
-    names = je.world.field_names(cfg)
+    names = je._world.field_names(cfg)
     assert int(out.nan_step[names.index("dye")]) == 0
     assert int(out.nan_step[names.index("velocity")]) == -1
 
@@ -493,41 +493,41 @@ def test_config_rejects_bad_values_with_the_field_name():
 
 
 def _public_callables():
-    import jaxerode.boundary
-    import jaxerode.diffusion
-    import jaxerode.fluid.advect
-    import jaxerode.fluid.multigrid
-    import jaxerode.fluid.pcg
-    import jaxerode.fluid.pressure
-    import jaxerode.grid
+    import jaxerode._boundary
+    import jaxerode._diffusion
+    import jaxerode._fluid.advect
+    import jaxerode._fluid.multigrid
+    import jaxerode._fluid.pcg
+    import jaxerode._fluid.pressure
+    import jaxerode._grid
     import jaxerode.bodies
-    import jaxerode.density
-    import jaxerode.frame
+    import jaxerode._density
+    import jaxerode._frame
     import jaxerode.levelset
     import jaxerode.meshes
-    import jaxerode.phenomena.erosion
-    import jaxerode.phenomena.sediment
-    import jaxerode.shapes
-    import jaxerode.world
+    import jaxerode._phenomena.erosion
+    import jaxerode._phenomena.sediment
+    import jaxerode._shapes
+    import jaxerode._world
 
     modules = [
         je,
-        jaxerode.boundary,
-        jaxerode.diffusion,
-        jaxerode.fluid.advect,
-        jaxerode.fluid.multigrid,
-        jaxerode.fluid.pcg,
-        jaxerode.fluid.pressure,
-        jaxerode.grid,
-        jaxerode.shapes,
-        jaxerode.world,
-        jaxerode.frame,
+        jaxerode._boundary,
+        jaxerode._diffusion,
+        jaxerode._fluid.advect,
+        jaxerode._fluid.multigrid,
+        jaxerode._fluid.pcg,
+        jaxerode._fluid.pressure,
+        jaxerode._grid,
+        jaxerode._shapes,
+        jaxerode._world,
+        jaxerode._frame,
         jaxerode.levelset,
         jaxerode.bodies,
         jaxerode.meshes,
-        jaxerode.density,
-        jaxerode.phenomena.erosion,
-        jaxerode.phenomena.sediment,
+        jaxerode._density,
+        jaxerode._phenomena.erosion,
+        jaxerode._phenomena.sediment,
         je.scene,
         je.simulate,
     ]
@@ -556,7 +556,7 @@ def test_auto_checkpoint_keeps_what_fits_and_bounds_a_steps_intermediates():
     import equinox as eqx
     from fitting import scenes
 
-    from jaxerode import world
+    from jaxerode import _world as world
 
     assert world.auto_checkpoint(10, 5, 2, budget=50) == "none"
     assert world.auto_checkpoint(10, 6, 2, budget=50) == "chunk"

@@ -24,7 +24,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from jaxerode import cli
+from jaxerode import _cli as cli
 from jaxerode import scene as sc
 
 ROOT = pathlib.Path(__file__).parent.parent

@@ -12,9 +12,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 import jaxerode.meshes
-from jaxerode import meshes, shapes
-from jaxerode.frame import Frame
-from jaxerode.grid import Grid
+from jaxerode import meshes, _shapes as shapes
+from jaxerode._frame import Frame
+from jaxerode._grid import Grid
 
 
 def _centres(grid):

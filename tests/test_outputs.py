@@ -18,9 +18,9 @@ import pytest
 from test_cli import TINY
 
 import jaxerode as je
-from jaxerode import cli, outputs, simulate
+from jaxerode import _cli as cli, outputs, simulate
 from jaxerode import scene as sc
-from jaxerode.files import atomic_write
+from jaxerode._files import atomic_write
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -100,12 +100,25 @@ def test_the_public_api_exports_what_users_need_with_docstrings():
     for name in je.__all__:
         obj = getattr(je, name)
         assert (obj.__doc__ or "").strip(), f"jaxerode.{name} has no docstring"
-    # the examples and the fitting package reach the simulator through the public names only
-    internal = {"world", "grid", "boundary", "diffusion", "fluid", "phenomena", "density", "shapes", "files"}
+    # every module is public (documented, docs/api/<name>.md) or named as internal (a leading _)
+    public = {"bodies", "laws", "levelset", "meshes", "outputs", "scene", "simulate", "timestep"}
+    for path in (ROOT / "jaxerode").iterdir():
+        if path.name.startswith("__") or path.name == "scenes" or not (path.suffix == ".py" or path.is_dir()):
+            continue
+        assert path.stem in public or path.stem.startswith("_"), f"jaxerode/{path.name}: neither public nor _"
+        if path.stem in public:
+            assert (ROOT / "docs" / "api" / f"{path.stem}.md").is_file(), path.stem
+    # the examples reach the simulator through the public names only
     for path in (ROOT / "examples").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxerode."):
-                assert node.module.split(".")[1] not in internal, f"{path}: imports {node.module}"
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxerode"):
+                parts = node.module.split(".")
+                names = [a.name for a in node.names] if len(parts) == 1 else [parts[1]]
+                assert not any(n.startswith("_") for n in names), f"{path}: imports {node.module}"
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    private = a.name.startswith("jaxerode.") and a.name.split(".")[1].startswith("_")
+                    assert not private, f"{path}: imports {a.name}"
 
 
 def test_importing_jaxerode_leaves_the_mesh_libraries_out():
@@ -225,7 +238,7 @@ def test_an_interrupted_run_writes_its_summary(tiny, tmp_path, monkeypatch):
 
 
 def test_solve_spd_reports_a_solve_stopped_at_its_cap():
-    from jaxerode.fluid.pcg import solve_spd
+    from jaxerode._fluid.pcg import solve_spd
 
     n = 40
     diag = jnp.linspace(1.0, 1e3, n, dtype=jnp.float64)  # condition number 1e3: many iterations

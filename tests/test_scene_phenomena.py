@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import skimage.io
 
-from jaxerode import cli, outputs, simulate, timestep
+from jaxerode import _cli as cli, outputs, simulate, timestep
 from jaxerode import scene as sc
-from jaxerode.phenomena import sediment as sediment_law
+from jaxerode._phenomena import sediment as sediment_law
 
 HB = 0.025  # body cells (local length)
 CELLS = [24, 16]

@@ -11,7 +11,7 @@ import pytest
 import jaxerode as je
 from gradcheck import assert_matches_central_differences
 from jaxerode import bodies as B
-from jaxerode.phenomena import sediment as S
+from jaxerode._phenomena import sediment as S
 
 N = 32
 RHO_S = 2.0
@@ -184,7 +184,7 @@ def test_erosion_and_sedimentation_in_a_flow_conserve_mass():
     """A stream erodes a disc (equations 7-9) and carries the sand, which settles onto the bed:
     disc + bed + suspended mass stays within 1% of its start (the suspension is carried in flux
     form, and exchange is exact)."""
-    from jaxerode.phenomena import erosion as E
+    from jaxerode._phenomena import erosion as E
 
     nb = (40, 24)
     hb = 1.25 / nb[0]

@@ -1,4 +1,4 @@
-"""Each default and each range is declared once (:mod:`jaxerode.settings`): the scene loader's keys
+"""Each default and each range is declared once (:mod:`jaxerode._settings`): the scene loader's keys
 come from the config dataclasses' fields and the laws' declared constants, so a scene file and a
 direct ``Config(...)`` accept the same values and default to the same ones.
 
@@ -14,12 +14,12 @@ import pytest
 
 import jaxerode as je
 from jaxerode import bodies as B
-from jaxerode import boundary as bc
+from jaxerode import _boundary as bc
 from jaxerode import scene as sc
-from jaxerode import settings
-from jaxerode.fluid.pressure import PressureConfig
-from jaxerode.phenomena import acid, bubbles, erosion, sediment
-from jaxerode.world import FIELD_CONSTANTS, FLUID_CONSTANTS
+from jaxerode import _settings as settings
+from jaxerode._fluid.pressure import PressureConfig
+from jaxerode._phenomena import acid, bubbles, erosion, sediment
+from jaxerode._world import FIELD_CONSTANTS, FLUID_CONSTANTS
 
 BODY = {
     "name": "slab",

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-import jaxerode.density
-import jaxerode.shapes
-from jaxerode import density, frame, shapes
-from jaxerode.grid import Grid
+import jaxerode._density
+import jaxerode._shapes
+from jaxerode import _density as density, _frame as frame, _shapes as shapes
+from jaxerode._grid import Grid
 
 RNG = np.random.default_rng(0)
 
@@ -383,7 +383,7 @@ def test_density_file_errors_name_the_file_and_shapes(tmp_path):
 
 def test_public_functions_have_docstrings():
     missing = []
-    for mod in (jaxerode.shapes, jaxerode.density):
+    for mod in (jaxerode._shapes, jaxerode._density):
         for name, obj in vars(mod).items():
             if name.startswith("_") or not (inspect.isfunction(obj) or inspect.isclass(obj)):
                 continue

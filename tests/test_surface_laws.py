@@ -20,9 +20,9 @@ import jaxerode as je
 from jaxerode import bodies as solid
 from jaxerode import laws, simulate, timestep
 from jaxerode import scene as sc
-from jaxerode.phenomena import acid as acid_law
-from jaxerode.phenomena import erosion as erosion_law
-from jaxerode.phenomena import sediment as sediment_law
+from jaxerode._phenomena import acid as acid_law
+from jaxerode._phenomena import erosion as erosion_law
+from jaxerode._phenomena import sediment as sediment_law
 
 
 @laws.register

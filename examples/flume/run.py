@@ -3,7 +3,7 @@
     python examples/flume/run.py [--3d] [--out DIR] [--frames N]
 
 Erosion moves mass from the block into suspension and deposition from suspension onto the ground
-bodies, exactly (the exchange of ``jaxerode.phenomena.sediment``); no sediment enters through the
+bodies, exactly (the sediment law's mass exchange); no sediment enters through the
 inflow, and what reaches the open outlet leaves. So
 
     solids(t) + suspended(t) + outflow(0..t) = solids(0) + suspended(0),

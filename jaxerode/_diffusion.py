@@ -17,9 +17,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .boundary import Boundaries, boundary_face_mask, pad_cells, pad_face
-from .fluid.pcg import solve_spd
-from .grid import Grid, cell_gradient, divergence, laplacian
+from ._boundary import Boundaries, boundary_face_mask, pad_cells, pad_face
+from ._fluid.pcg import solve_spd
+from ._grid import Grid, cell_gradient, divergence, laplacian
 
 
 def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps, vmap="auto"):
@@ -33,7 +33,7 @@ def implicit_diffuse(q, c_dt, lap, free, theta, diag_bound, rtol, max_steps, vma
         free: 1 where ``q`` is unknown, 0 where it is held at its current value.
         theta: 1 for backward Euler, 1/2 for Crank-Nicolson.
         diag_bound: an upper bound of the diagonal of ``-lap`` (1/length^2), for Jacobi.
-        vmap: how a vmapped solve runs (:data:`jaxerode.fluid.pcg.VMAP_MODES`).
+        vmap: how a vmapped solve runs (:data:`jaxerode._fluid.pcg.VMAP_MODES`).
 
     Returns ``(q_new, stats)`` (``num_steps``, ``residual`` relative to the right-hand side, and
     ``converged``).

@@ -26,7 +26,7 @@ import itertools
 import jax.numpy as jnp
 from jax import lax
 
-from ..grid import Grid, materialise, take
+from .._grid import Grid, materialise, take
 
 
 def coarsen_weights(grid: Grid, weights):

@@ -14,8 +14,8 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from .grid import Grid, pad_ghosts, take
-from .settings import check, setting
+from ._grid import Grid, pad_ghosts, take
+from ._settings import check, setting
 
 KINDS = ("wall", "open", "inflow", "periodic")
 PROFILES = ("uniform", "parabolic")

@@ -46,8 +46,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import bodies as solid
-from ..grid import Grid
-from ..settings import Constant, check, setting
+from .._grid import Grid
+from .._settings import Constant, check, setting
 from . import sampling_length
 from .sediment import sample_cells, splat_cells
 

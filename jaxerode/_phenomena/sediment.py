@@ -38,9 +38,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .. import bodies as solid
-from ..boundary import Boundaries
-from ..grid import Grid, divergence, take
-from ..settings import Constant, check, defaults, setting
+from .._boundary import Boundaries
+from .._grid import Grid, divergence, take
+from .._settings import Constant, check, defaults, setting
 from . import sampling_length
 
 HINDERED = ("paper", "richardson_zaki")

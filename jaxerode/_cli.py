@@ -27,7 +27,7 @@ import argparse
 import sys
 
 # Re-exported: plug-ins and the tests read the command's settings here.
-from .cache import CACHE_MAX_MB, cache_dir, cache_max_bytes, use_compile_cache  # noqa: F401
+from ._cache import CACHE_MAX_MB, cache_dir, cache_max_bytes, use_compile_cache  # noqa: F401
 
 PROG = "jaxerode"
 

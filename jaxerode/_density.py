@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .grid import Grid
+from ._grid import Grid
 
 
 def _float_dtype():

@@ -3,11 +3,11 @@
 Two kinds of value have a default and a range:
 
 * a static **setting** (a field of a frozen config dataclass such as
-  :class:`~jaxerode.fluid.pressure.PressureConfig`), declared with :func:`setting`. The dataclass's
+  :class:`~jaxerode.PressureConfig`), declared with :func:`setting`. The dataclass's
   ``__post_init__`` calls :func:`check`, and the scene loader derives its key from the same field
   (:func:`jaxerode.scene.setting_key`): the default, the accepted range and the choices are written
   once, so a scene file and a direct ``Config(...)`` accept the same values.
-* a differentiable **constant** (an entry of :class:`~jaxerode.world.Params`), declared as a
+* a differentiable **constant** (an entry of :class:`~jaxerode.Params`), declared as a
   :class:`Constant` in its law's ``CONSTANTS`` table: the default, the range a scene accepts, the
   unit, the fit's default transform and range, and the value on bodies the law does not act on.
   The law's ``make_params``, the scene's tables and ``fitting``'s free parameters all read it.
@@ -158,7 +158,7 @@ def check(obj) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Constant:
-    """A differentiable constant of a law (an entry of :class:`~jaxerode.world.Params`).
+    """A differentiable constant of a law (an entry of :class:`~jaxerode.Params`).
 
     Attributes:
         default: its value where the scene leaves it out (None: required).

@@ -9,7 +9,7 @@ Conventions (written once, used everywhere):
   are ``n + 1`` faces, the first and last on the domain boundary; along a periodic axis there are
   ``n`` (face ``i`` is the left face of cell ``i``, face ``n`` is face ``0``).
 * Stencils work on *padded* arrays: one ghost layer on every side, filled by the boundary
-  conditions (``jaxerode.boundary``), so the same code serves walls, inflows, outflows and periods.
+  conditions (``jaxerode._boundary``), so the same code serves walls, inflows, outflows and periods.
 * Units: lengths in metres (or any consistent length unit), like ``spacing`` and ``origin``.
 """
 

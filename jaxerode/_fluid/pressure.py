@@ -23,9 +23,9 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ..boundary import Boundaries, boundary_face_mask, closed_box, is_closed, pad_cells, pad_pressure
-from ..grid import Grid, cell_gradient, cells_to_faces, divergence
-from ..settings import check, setting
+from .._boundary import Boundaries, boundary_face_mask, closed_box, is_closed, pad_cells, pad_pressure
+from .._grid import Grid, cell_gradient, cells_to_faces, divergence
+from .._settings import check, setting
 from . import multigrid
 from .pcg import VMAP_MODES, solve_spd
 

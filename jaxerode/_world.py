@@ -24,18 +24,18 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from . import bodies as solid
-from . import boundary as bc
+from . import _boundary as bc
 from . import laws as laws_mod
-from .diffusion import diffuse_scalar, diffuse_velocity
-from .fluid.advect import SCHEMES, advect_cells, advect_conservative, advect_faces
-from .fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
-from .grid import Grid, cells_to_faces, materialise
-from .phenomena import acid as acid_law
-from .phenomena import bubbles as bubble_law
-from .phenomena import erosion as erosion_law
-from .phenomena import sediment as sediment_law
-from .settings import Constant, check, setting
-from .shapes import Obstacle
+from ._diffusion import diffuse_scalar, diffuse_velocity
+from ._fluid.advect import SCHEMES, advect_cells, advect_conservative, advect_faces
+from ._fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
+from ._grid import Grid, cells_to_faces, materialise
+from ._phenomena import acid as acid_law
+from ._phenomena import bubbles as bubble_law
+from ._phenomena import erosion as erosion_law
+from ._phenomena import sediment as sediment_law
+from ._settings import Constant, check, setting
+from ._shapes import Obstacle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +66,7 @@ class Config:
 
     Attributes:
         grid: the fluid grid.
-        boundaries: per axis, the (lower, upper) :class:`~jaxerode.boundary.Side`.
+        boundaries: per axis, the (lower, upper) :class:`~jaxerode.Side`.
         scalars: the scalar fields, in order.
         obstacles: rigid solid obstacles in the flow.
         advection: ``"maccormack"`` (second order, clamped), ``"maccormack_unclamped"`` (second
@@ -303,7 +303,7 @@ def field_names(config: Config) -> tuple[str, ...]:
 def make_params(config: Config, **values) -> Params:
     """Params with defaults (no gravity, no buoyancy, nu = 0, rho = 1, kappa = 0, no sources, no
     body speed), overridden by ``values`` (``kappa`` and ``sources`` as dicts by field name,
-    ``erosion`` as a dict of :func:`jaxerode.phenomena.erosion.make_params` arguments or an
+    ``erosion`` as a dict of :func:`jaxerode.make_params` arguments or an
     ``ErosionParams``)."""
     dtype = jnp.result_type(float)
     g = config.grid

@@ -21,8 +21,8 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
-from ..boundary import Boundaries, closed_box, pad_cells, pad_face
-from ..grid import (
+from .._boundary import Boundaries, closed_box, pad_cells, pad_face
+from .._grid import (
     Grid,
     divergence,
     faces_to_cells,

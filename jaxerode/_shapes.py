@@ -23,7 +23,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from .frame import rotation_matrix
+from ._frame import rotation_matrix
 
 SHAPES = ("sphere", "box", "cylinder")
 

@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ..boundary import Boundaries
-from ..fluid.advect import velocity_sampler
-from ..grid import Grid
-from ..settings import Constant, check, setting
+from .._boundary import Boundaries
+from .._fluid.advect import velocity_sampler
+from .._grid import Grid
+from .._settings import Constant, check, setting
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,10 +33,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import bodies as solid
-from ..boundary import Boundaries
-from ..fluid.advect import velocity_sampler
-from ..grid import Grid
-from ..settings import Constant, check, setting
+from .._boundary import Boundaries
+from .._fluid.advect import velocity_sampler
+from .._grid import Grid
+from .._settings import Constant, check, setting
 from . import sampling_length
 
 SHEAR = ("tangential", "full")
