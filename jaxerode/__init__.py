@@ -15,7 +15,7 @@ without notice.
 from . import bodies, laws, levelset, outputs, scene, simulate, timestep
 from .bodies import Bodies, BodySettings, add_body, mass_properties
 from ._boundary import Side, closed_box, periodic_box
-from ._cache import use_compile_cache
+from ._cache import cacheable_gradients, use_compile_cache
 from ._fluid.pressure import PressureConfig
 from ._frame import Frame
 from ._grid import Grid
@@ -67,6 +67,7 @@ __all__ = [
     "State",
     "add_body",
     "bodies",
+    "cacheable_gradients",
     "checkpoint_plan",
     "closed_box",
     "colormap",

@@ -115,3 +115,30 @@ def use_compile_cache(path: str | os.PathLike | None = None, max_mb: float | Non
         jax.config.update("jax_compilation_cache_max_size", limit)
     jax.config.update("jax_compilation_cache_dir", path)
     return path
+
+
+def cacheable_gradients() -> bool:
+    """Let JAX's on-disk cache keep the programs that differentiate through the linear solves.
+
+    lineax checks every tangent and adjoint solve of ``jax.jvp`` and ``jax.grad`` with
+    ``equinox.error_if``. Equinox's default (``EQX_ON_ERROR=raise``) makes that check a host
+    callback, and JAX never writes a program with a host callback to its on-disk cache, so every
+    gradient compiles anew in every process (23 of the 54 s of the acid gradient test, each run).
+    ``EQX_ON_ERROR=nan`` makes a failed check return NaN instead of raising, with no callback:
+    the gradient of a solve that failed is NaN, which the outer loop and the fits test for.
+
+    Sets ``nan`` for this process and the processes it starts, unless ``EQX_ON_ERROR`` is set
+    already (the user's choice wins). The ``jaxerode`` command calls it; a program using the
+    Python API may. Returns whether it changed the setting. Equinox reads the variable when it
+    is imported; after that, this sets the value equinox's checks read (``equinox._errors``), so
+    a test (``tests/test_fluid.py``) checks that the gradient program it gives has no callback.
+    """
+    if "EQX_ON_ERROR" in os.environ:
+        return False
+    os.environ["EQX_ON_ERROR"] = "nan"
+    import sys
+
+    errors = sys.modules.get("equinox._errors")
+    if errors is not None and getattr(errors, "EQX_ON_ERROR", None) == "raise":
+        errors.EQX_ON_ERROR = "nan"
+    return True

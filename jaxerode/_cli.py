@@ -27,7 +27,7 @@ import argparse
 import sys
 
 # Re-exported: plug-ins and the tests read the command's settings here.
-from ._cache import CACHE_MAX_MB, cache_dir, cache_max_bytes, use_compile_cache  # noqa: F401
+from ._cache import CACHE_MAX_MB, cache_dir, cache_max_bytes, cacheable_gradients, use_compile_cache  # noqa: F401
 
 PROG = "jaxerode"
 
@@ -110,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             use_compile_cache()  # the command's folder and limit unless JAX has its own
         except ValueError as e:  # a bad JAXERODE_CACHE_MAX_MB, before any work
             return _fail(e, 2)
+        cacheable_gradients()  # so that fit's gradients are kept on disk too
     try:
         if args.command == "scenes":
             for name in builtin_scenes():

@@ -4,7 +4,11 @@ compilation dominates the time of small tests."""
 
 import os
 
-import jax
+# Before equinox is imported (the tests' subprocesses inherit it): the gradient programs are
+# kept in the on-disk cache (jaxerode._cache.cacheable_gradients says why).
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

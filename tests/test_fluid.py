@@ -318,3 +318,33 @@ def test_vmapped_solves_equal_each_members_solve_and_jacfwd_equals_jvp():
     for i in range(3):
         want = jax.jit(jax.jacfwd(f))(thetas[i], bs[i])
         np.testing.assert_allclose(nested[i], want, rtol=0, atol=1e-10 * float(jnp.abs(want).max()))
+
+
+def test_gradient_programs_have_no_host_callback_and_a_failed_tangent_solve_is_nan():
+    """With ``EQX_ON_ERROR=nan`` (``jaxerode.cacheable_gradients``, set for the tests in
+    conftest.py and by the ``jaxerode`` command), lineax's check of the tangent and adjoint solves
+    is no host callback, so JAX's on-disk cache keeps the gradient programs; a tangent solve that
+    stops at its cap gives NaN instead of raising (the primal one still returns its iterate)."""
+    import os
+
+    from jaxerode._fluid import multigrid
+    from jaxerode._fluid.pcg import solve_spd
+
+    assert os.environ.get("EQX_ON_ERROR") == "nan"
+    assert not je.cacheable_gradients()  # set already: the user's (here conftest's) choice stays
+    g = je.Grid((12, 10), 0.1)
+    open_box = jnp.zeros(g.shape, bool).at[0].set(True)
+    b = jnp.sin(jnp.arange(g.shape[0] * g.shape[1], dtype=jnp.float64).reshape(g.shape))
+
+    def solve(s, max_steps):
+        w = tuple(jnp.full(g.face_shape(a), 1.0 + s) for a in range(g.ndim))
+        apply, diag, keep = multigrid.stencil_operator(g, w, open_box)
+        y, _ = solve_spd(apply, b * keep, rtol=1e-12, max_steps=max_steps, preconditioner=lambda r: r / diag)
+        return jnp.sum(y**2)
+
+    text = jax.jit(jax.grad(lambda s: solve(s, 400))).lower(0.3).as_text()
+    assert "callback" not in text
+    _, tangent = jax.jvp(lambda s: solve(s, 2), (0.3,), (1.0,))
+    assert np.isnan(float(tangent))
+    value, tangent = jax.jvp(lambda s: solve(s, 400), (0.3,), (1.0,))
+    assert np.isfinite(float(value)) and np.isfinite(float(tangent)) and float(tangent) != 0
