@@ -123,9 +123,9 @@ def cacheable_gradients() -> bool:
     lineax checks every tangent and adjoint solve of ``jax.jvp`` and ``jax.grad`` with
     ``equinox.error_if``. Equinox's default (``EQX_ON_ERROR=raise``) makes that check a host
     callback, and JAX never writes a program with a host callback to its on-disk cache, so every
-    gradient compiles anew in every process (23 of the 54 s of the acid gradient test, each run).
-    ``EQX_ON_ERROR=nan`` makes a failed check return NaN instead of raising, with no callback:
-    the gradient of a solve that failed is NaN, which the outer loop and the fits test for.
+    gradient compiles anew in every process. ``EQX_ON_ERROR=nan`` makes a failed check return NaN
+    instead of raising an error from inside the compiled program, with no callback: the
+    derivative through a tangent solve that failed is NaN.
 
     Sets ``nan`` for this process and the processes it starts, unless ``EQX_ON_ERROR`` is set
     already (the user's choice wins). The ``jaxerode`` command calls it; a program using the

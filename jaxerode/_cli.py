@@ -19,6 +19,8 @@ that JAX deletes the programs least recently used. JAX's own setting (``JAX_COMP
 or ``jax_compilation_cache_dir`` set by a program that embeds ``main``) wins, an empty one
 included, and then the size limit is JAX's too; so does a size limit JAX was given
 (``JAX_COMPILATION_CACHE_MAX_SIZE``, or ``jax_compilation_cache_max_size`` set by that program).
+Those commands also set ``EQX_ON_ERROR=nan`` unless it is set (:func:`jaxerode.cacheable_gradients`),
+so that the gradient programs of ``fit`` are kept too.
 """
 
 from __future__ import annotations

@@ -40,24 +40,6 @@ from ._phenomena import erosion as erosion_law
 from ._phenomena import sediment as sediment_law
 from ._settings import Constant
 
-__all__ = [
-    "Constant",
-    "Surface",
-    "SurfaceLaw",
-    "SetSpeed",
-    "Erosion",
-    "Deposition",
-    "Acid",
-    "REGISTRY",
-    "BUILT_IN",
-    "register",
-    "law_class",
-    "surface_laws",
-    "flow_moves",
-    "move_surfaces",
-    "bound_motion",
-]
-
 
 @dataclasses.dataclass(frozen=True)
 class Surface:

@@ -330,7 +330,7 @@ def test_gradient_programs_have_no_host_callback_and_a_failed_tangent_solve_is_n
     from jaxerode._fluid import multigrid
     from jaxerode._fluid.pcg import solve_spd
 
-    assert os.environ.get("EQX_ON_ERROR") == "nan"
+    assert os.environ.get("EQX_ON_ERROR") == "nan", "conftest.py sets it unless EQX_ON_ERROR is set"
     assert not je.cacheable_gradients()  # set already: the user's (here conftest's) choice stays
     g = je.Grid((12, 10), 0.1)
     open_box = jnp.zeros(g.shape, bool).at[0].set(True)
