@@ -129,9 +129,11 @@ def cacheable_gradients() -> bool:
 
     Sets ``nan`` for this process and the processes it starts, unless ``EQX_ON_ERROR`` is set
     already (the user's choice wins). The ``jaxerode`` command calls it; a program using the
-    Python API may. Returns whether it changed the setting. Equinox reads the variable when it
-    is imported; after that, this sets the value equinox's checks read (``equinox._errors``), so
-    a test (``tests/test_fluid.py``) checks that the gradient program it gives has no callback.
+    Python API may, before it traces any gradient (equinox keeps a check it traced once, with the
+    setting of that time). Returns whether it changed the setting. Equinox reads the variable
+    when it is imported; after that, this sets the value its checks read (``equinox._errors``),
+    so ``tests/test_fluid.py`` checks, in a fresh process, that the gradient program then has no
+    callback.
     """
     if "EQX_ON_ERROR" in os.environ:
         return False

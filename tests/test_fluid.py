@@ -348,3 +348,31 @@ def test_gradient_programs_have_no_host_callback_and_a_failed_tangent_solve_is_n
     assert np.isnan(float(tangent))
     value, tangent = jax.jvp(lambda s: solve(s, 400), (0.3,), (1.0,))
     assert np.isfinite(float(value)) and np.isfinite(float(tangent)) and float(tangent) != 0
+
+
+def test_cacheable_gradients_after_equinox_is_imported():
+    """The ``jaxerode`` command calls ``cacheable_gradients`` after jaxerode (and so equinox) is
+    imported, with ``EQX_ON_ERROR`` unset, before it traces anything: a gradient through a solve
+    has no host callback then, and has one without the call (fresh processes, no conftest.py;
+    equinox caches its traced check, so the two cannot share a process)."""
+    import subprocess
+    import sys
+
+    code = """
+import jax, jax.numpy as jnp
+import jaxerode as je
+from jaxerode._fluid.pcg import solve_spd
+
+def loss(s):
+    y, _ = solve_spd(lambda v: (2.0 + s) * v, jnp.ones(8), rtol=1e-10, max_steps=50)
+    return jnp.sum(y)
+
+changed = je.cacheable_gradients() if CALL else None
+print(changed, "callback" in jax.jit(jax.grad(loss)).lower(0.5).as_text())
+"""
+    env = {k: v for k, v in os.environ.items() if k != "EQX_ON_ERROR"}
+    for call, want in ((False, ["None", "True"]), (True, ["True", "False"])):
+        run = [sys.executable, "-c", f"CALL = {call}\n" + code]
+        out = subprocess.run(run, capture_output=True, text=True, env=env, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert out.stdout.split() == want, (call, out.stdout)
