@@ -78,6 +78,7 @@ nav:
       - jaxerode.scene: api/scene.md
       - jaxerode.simulate: api/simulate.md
       - jaxerode.bodies: api/bodies.md
+      - jaxerode.rigid: api/rigid.md
       - jaxerode.levelset: api/levelset.md
       - jaxerode.meshes: api/meshes.md
       - fitting: api/fitting.md

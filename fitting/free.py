@@ -39,6 +39,7 @@ from jaxerode import scene as sc
 from jaxerode._phenomena import acid as acid_law
 from jaxerode._phenomena import sediment as sediment_law
 from jaxerode import Params
+from jaxerode import rigid as rigid_mod
 from jaxerode._world import FIELD_CONSTANTS, FLUID_CONSTANTS
 
 TRANSFORMS = ("log", "bounded", "linear")
@@ -91,6 +92,8 @@ def _defaults(parts):
         return _spec(acid_law.CONSTANTS[parts[1]])
     if len(parts) == 2 and parts[0] == "sediment":
         return _spec(sediment_law.CONSTANTS[parts[1]])
+    if len(parts) == 2 and parts[0] == "rigid":
+        return _spec(rigid_mod.CONSTANTS[parts[1]])
     if parts[0] == "bodies" and parts[-1] == "speed":
         return ("linear", None, "length/time")
     if parts[0] == "fields":
@@ -249,6 +252,8 @@ def available(scene: sc.Scene) -> list[str]:
             names += [f"acid.{c}" for c in acid_law.CONSTANTS]
     if p.sediment is not None:
         names += [f"sediment.{c}" for c in sediment_law.CONSTANTS]
+    if p.rigid is not None:
+        names += [f"rigid.{c}" for c in rigid_mod.CONSTANTS]
     if p.body_speed is not None:
         names += [f"bodies.{b.name}.speed" for b in scene.bodies]
     names += [f"fields.{f}.kappa" for f in p.kappa]
@@ -348,6 +353,11 @@ def resolve(
     elif parts[0] == "sediment":
         default_transform, default_bounds, unit = _spec(sediment_law.CONSTANTS[parts[1]])
         getter = lambda q, c=parts[1]: getattr(q.sediment, c)
+        get, put = getter, lambda q, v, g=getter: eqx.tree_at(g, q, jnp.asarray(v, g(q).dtype))
+        current = float(getter(p))
+    elif parts[0] == "rigid":
+        default_transform, default_bounds, unit = _spec(rigid_mod.CONSTANTS[parts[1]])
+        getter = lambda q, c=parts[1]: getattr(q.rigid, c)
         get, put = getter, lambda q, v, g=getter: eqx.tree_at(g, q, jnp.asarray(v, g(q).dtype))
         current = float(getter(p))
     elif parts[0] == "bodies" and parts[-1] == "speed":

@@ -200,6 +200,9 @@ class Problem(_Objective):
         # per slot: the smallest cell (local length) and the frame's scale (world per local)
         self._h = np.min(np.asarray(scene.state.bodies.spacing), axis=1)
         self._scale = np.asarray(scene.state.bodies.frame.scale, float).reshape(-1)
+        # per slot: the world size of the body grid's longest side
+        b = scene.state.bodies
+        self._extent = np.max(np.asarray(b.spacing) * np.asarray(b.shape), axis=1) * self._scale
         self._surface_points = {}
         for t in targets:
             if t.distance is not None and t.distance.shape != tuple(scene.state.bodies.shape):
@@ -357,6 +360,13 @@ class Problem(_Objective):
         if t.kind == "silhouette":
             mask = losses.silhouette(bodies, t.slot, t.camera, width, self.samples)
             return scale * losses.silhouette_residual(mask, target)
+        if t.kind == "pose":
+            # in body cells: the frame's offset, and its rotation's error at the grid's edge
+            hw = h * float(self._scale[t.slot])
+            reach = 0.5 * float(self._extent[t.slot])
+            dt = bodies.frame.translation[t.slot] - target[0]
+            dr = (bodies.frame.rotation[t.slot] - target[1:]) * reach
+            return scale * jnp.concatenate([dt, dr.reshape(-1)]) / hw
         if t.kind == "points" and t.distance is None:  # in body cells, RMS over the target's surface
             r = losses.points_residual(phi, bodies, t.slot, target, data[1].astype(phi.dtype))
             return scale * r / (h * float(self._scale[t.slot]))
@@ -426,7 +436,7 @@ class Problem(_Objective):
         out = []
         for t, b in zip(self.targets, bodies):
             h = float(self._h[t.slot])
-            if t.kind == "points" and t.distance is None:  # a surface without an inside to compare
+            if (t.kind == "points" and t.distance is None) or t.kind == "pose":  # no inside to compare
                 out.append(float("nan"))
                 continue
             if t.kind == "silhouette":

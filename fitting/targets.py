@@ -30,7 +30,7 @@ from jaxerode import Grid
 MESH_EXTENSIONS = (".obj", ".stl", ".ply", ".glb", ".off")
 FIELD_EXTENSIONS = (".npy", ".npz")
 IMAGE_EXTENSIONS = (".png",)
-KINDS = ("sdf", "silhouette", "points")
+KINDS = ("sdf", "silhouette", "points", "pose")
 SVG_EXTENSIONS = (".svg",)
 
 
@@ -582,6 +582,25 @@ def frame_bodies(path) -> list[str]:
         return [k.split("/")[1] for k in data.files if k.startswith("bodies/") and k.endswith("/phi")]
 
 
+def load_pose(path, body: str | None = None) -> np.ndarray:
+    """A body's pose in a frame file of ``jaxerode run``: its frame's translation (world length)
+    and rotation as the ``(d + 1, d)`` data of a ``"pose"`` target."""
+    path = os.fspath(path)
+    names = frame_bodies(path)
+    if not names:
+        raise ValueError(f"{path}: not a frame file of jaxerode run with bodies (no bodies/NAME/phi)")
+    if body is None:
+        if len(names) != 1:
+            raise ValueError(f"{path}: holds bodies {names}; name one (FILE:BODY)")
+        body = names[0]
+    if body not in names:
+        raise ValueError(f"{path}: has no body {body!r}; it holds {names}")
+    with np.load(path, allow_pickle=False) as data:
+        t = np.asarray(data[f"bodies/{body}/translation"], np.float64)
+        r = np.asarray(data[f"bodies/{body}/rotation"], np.float64)
+    return np.concatenate([t[None], r])
+
+
 def frame_time(path) -> float | None:
     """The simulated time (s) of a frame file of ``jaxerode run`` (its ``t``), or None for an
     array file without one."""
@@ -759,6 +778,14 @@ class Target:
                 object.__setattr__(self, "distance", distance)
         elif self.distance is not None:
             raise ValueError(f"Target.distance belongs to a 'points' target, not a {self.kind!r} one")
+        elif self.kind == "pose":
+            if data.ndim != 2 or data.shape[1] not in (2, 3) or data.shape[0] != data.shape[1] + 1:
+                raise ValueError(
+                    f"Target.data of a 'pose' target must be (d + 1, d): the frame's translation, then "
+                    f"its rotation's rows; got {data.shape}"
+                )
+            if not np.allclose(data[1:] @ data[1:].T, np.eye(data.shape[1]), atol=1e-5):
+                raise ValueError("Target.data of a 'pose' target: its rotation rows are not orthonormal")
         elif data.ndim not in (2, 3):
             raise ValueError(f"Target.data of an 'sdf' target must be a 2D or 3D grid, got {data.shape}")
         object.__setattr__(self, "time", time)
@@ -800,10 +827,12 @@ class Target:
                     f"Target.from_file: {path!r}: give the time the target shows (FILE@SECONDS); only a "
                     "frame file of jaxerode run carries its own"
                 )
-        if mesh_as not in ("points", "surface", "sdf"):
+        if mesh_as not in ("points", "surface", "sdf", "pose"):
             raise ValueError(
-                f"Target.from_file: mesh_as must be 'points', 'surface' or 'sdf', got {mesh_as!r}"
+                f"Target.from_file: mesh_as must be 'points', 'surface', 'sdf' or 'pose', got {mesh_as!r}"
             )
+        if mesh_as == "pose":
+            return Target(time, slot, "pose", load_pose(path, body), None, weight)
         if ext in MESH_EXTENSIONS:
             if mesh_as == "sdf":
                 return Target(time, slot, "sdf", sdf_from_mesh(path, bodies, slot), None, weight)

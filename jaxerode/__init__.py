@@ -4,7 +4,7 @@ After Wojtan, Carlson, Mucha and Turk, "Animating Corrosion and Erosion" (2007);
 in docstrings refer to that paper.
 
 The public API is what this module exports (``__all__``) and the submodules it names: ``bodies``,
-``laws`` (surface laws), ``levelset``, ``timestep`` (stability bounds and substep plans),
+``laws`` (surface laws), ``levelset``, ``rigid`` (rigid dynamics, contacts), ``timestep`` (stability bounds and substep plans),
 ``outputs`` (what a run writes), ``simulate`` (the outer loop), ``scene`` (the scene format) and
 ``meshes`` (imported on first use: it needs scikit-image and trimesh). The modules whose names
 start with an underscore (``_world``, ``_grid``, ``_fluid``, ``_phenomena``, ...) are internal, as
@@ -12,7 +12,7 @@ in the JAX libraries: what they hold that users need is exported here, and the r
 without notice.
 """
 
-from . import bodies, laws, levelset, outputs, scene, simulate, timestep
+from . import bodies, laws, levelset, outputs, rigid, scene, simulate, timestep
 from .bodies import Bodies, BodySettings, add_body, mass_properties
 from ._boundary import Side, closed_box, periodic_box
 from ._cache import cacheable_gradients, use_compile_cache
@@ -20,6 +20,7 @@ from ._fluid.pressure import PressureConfig
 from ._frame import Frame
 from ._grid import Grid
 from .outputs import OutputError, OutputFolder, colormap, preview_image
+from .rigid import RigidConfig, RigidParams, SplitConfig
 from ._phenomena.acid import AcidConfig, Reaction
 from ._phenomena.bubbles import BubbleConfig
 from ._phenomena.erosion import ErosionConfig
@@ -57,6 +58,8 @@ __all__ = [
     "Plan",
     "PressureConfig",
     "Reaction",
+    "RigidConfig",
+    "RigidParams",
     "ScalarField",
     "Scene",
     "SceneError",
@@ -64,6 +67,7 @@ __all__ = [
     "SedimentConfig",
     "Side",
     "SimulationError",
+    "SplitConfig",
     "State",
     "add_body",
     "bodies",
@@ -83,6 +87,7 @@ __all__ = [
     "periodic_box",
     "plan",
     "preview_image",
+    "rigid",
     "rollout",
     "run",
     "scene",

@@ -26,6 +26,7 @@ from jaxtyping import Array, Float, Int
 from . import bodies as solid
 from . import _boundary as bc
 from . import laws as laws_mod
+from . import rigid as rigid_mod
 from ._diffusion import diffuse_scalar, diffuse_velocity
 from ._fluid.advect import SCHEMES, advect_cells, advect_conservative, advect_faces
 from ._fluid.pressure import PressureConfig, fluid_fractions, poisson, project, subtract_gradient
@@ -90,6 +91,8 @@ class Config:
         bubbles: passive bubbles born from the reaction's gas (paper 7; needs acid), or None.
         laws: registered surface laws beyond the built-in ones (:mod:`jaxerode.laws`; needs
             bodies; constants in ``Params.laws``).
+        rigid: rigid dynamics of the dynamic bodies (:mod:`jaxerode.rigid`; needs bodies with
+            ``rigid_motion``; contact constants in ``Params.rigid``), or None.
     """
 
     grid: Grid
@@ -114,6 +117,7 @@ class Config:
     acid: acid_law.AcidConfig | None = None
     bubbles: bubble_law.BubbleConfig | None = None
     laws: tuple = ()
+    rigid: rigid_mod.RigidConfig | None = None
 
     def __post_init__(self):
         g = self.grid
@@ -172,6 +176,8 @@ class Config:
         names = [law.name for law in self.laws]
         if len(set(names)) != len(names):
             raise ValueError(f"Config.laws: each law once, got {names}")
+        if self.rigid is not None and (self.bodies is None or not self.bodies.rigid_motion):
+            raise ValueError("Config.rigid needs Config.bodies with rigid_motion = True")
         if self.erosion is not None and self.bodies is None:
             raise ValueError("Config.erosion needs Config.bodies (erosion acts on the bodies' surfaces)")
         if self.bodies is not None and len(self.bodies.shape) != g.ndim:
@@ -236,6 +242,7 @@ class Params(eqx.Module):
         bubble_rise_speed: rise velocity of bubbles relative to the fluid (length/time).
         laws: the constants of the registered surface laws (``Config.laws``), by law name and
             constant: ``(capacity,)`` arrays in the law's units.
+        rigid: the contact constants (:class:`jaxerode.rigid.RigidParams`), when ``Config.rigid``.
     """
 
     gravity: Float[Array, " d"]
@@ -252,6 +259,7 @@ class Params(eqx.Module):
     acid: acid_law.AcidParams | None = None
     bubble_rise_speed: Float[Array, ""] | None = None
     laws: dict[str, dict[str, Float[Array, " b"]]] = dataclasses.field(default_factory=dict)
+    rigid: rigid_mod.RigidParams | None = None
 
 
 class State(eqx.Module):
@@ -327,6 +335,12 @@ def make_params(config: Config, **values) -> Params:
     elif sediment is not None:
         raise ValueError("make_params: sediment needs Config.sediment")
     laws = _law_params(config, values.pop("laws", None), dtype)
+    rigid = values.pop("rigid", None)
+    if config.rigid is not None:
+        if not isinstance(rigid, rigid_mod.RigidParams):
+            rigid = rigid_mod.make_params(dtype=dtype, **(rigid or {}))
+    elif rigid is not None:
+        raise ValueError("make_params: rigid needs Config.rigid")
     acid = values.pop("acid", None)
     if config.acid is not None:
         if not isinstance(acid, acid_law.AcidParams):
@@ -337,7 +351,7 @@ def make_params(config: Config, **values) -> Params:
         defaults["bubble_rise_speed"] = bubble_law.CONSTANTS["rise_speed"].default
     elif "bubble_rise_speed" in values:
         raise ValueError("make_params: bubble_rise_speed needs Config.bubbles")
-    known = sorted(defaults) + ["acid", "body_speed", "erosion", "kappa", "sediment", "sources"]
+    known = sorted(defaults) + ["acid", "body_speed", "erosion", "kappa", "rigid", "sediment", "sources"]
     for k in values:
         if k not in defaults and k != "body_speed":
             raise ValueError(f"make_params: unknown parameter {k!r}; known: {known}")
@@ -361,7 +375,14 @@ def make_params(config: Config, **values) -> Params:
     if defaults["gravity"].shape != (g.ndim,):
         raise ValueError(f"make_params: gravity must have {g.ndim} entries, got {defaults['gravity'].shape}")
     return Params(
-        kappa=kappa, sources=sources, erosion=erosion, sediment=sediment, acid=acid, laws=laws, **defaults
+        kappa=kappa,
+        sources=sources,
+        erosion=erosion,
+        sediment=sediment,
+        acid=acid,
+        laws=laws,
+        rigid=rigid,
+        **defaults,
     )
 
 
@@ -487,7 +508,9 @@ def max_speed(u) -> jnp.ndarray:
 def step(state: State, params: Params, config: Config) -> State:
     """Advance one time step ``state.dt``: the paper's operator splitting, in order.
 
-    1. rigid motion of the bodies' frames; the solids' fluid fractions at the step's end;
+    1. rigid motion of the bodies' frames (with ``Config.rigid``: the dynamic bodies under gravity,
+       buoyancy, the fluid's force and contacts, :func:`jaxerode.rigid.advance`); the solids'
+       fluid fractions at the step's end;
     2. advection of the fields and the velocity (MacCormack or semi-Lagrangian, RK2 back-trace,
        after half of the last pressure gradient: the pressure predictor);
     3. sources of the fields;
@@ -515,7 +538,12 @@ def step(state: State, params: Params, config: Config) -> State:
     # Solids at the end of the step: the projection enforces the new boundary. Bodies move
     # rigidly first (their shapes change after the fluid, below).
     bodies = state.bodies
-    if bodies is not None and config.bodies.rigid_motion:
+    if bodies is not None and config.rigid is not None:
+        fluid = rigid_mod.Fluid(g, bcs, state.pressure, state.u, params.density, params.viscosity)
+        bodies = rigid_mod.advance(
+            bodies, params.rigid, config.rigid, dt, params.gravity, g, config.obstacles, state.t, fluid
+        )
+    elif bodies is not None and config.bodies.rigid_motion:
         bodies = solid.move_frames(bodies, dt)
     solid_phi, u_solid = obstacle_fields(config, t_new, dtype, bodies)
     # Changing solids make the fractions and the projection's set-up per-step work, which XLA

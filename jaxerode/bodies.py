@@ -31,7 +31,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from . import levelset
 from ._frame import Frame, rotation_matrix
@@ -54,6 +54,8 @@ class Bodies(eqx.Module):
         velocity: ``(capacity, d)`` velocity of the frame origin (world length / time).
         angular_velocity: ``(capacity, 1)`` in 2D or ``(capacity, 3)`` in 3D (radians / time).
         active: ``(capacity,)`` which slots hold a body.
+        kind: ``(capacity,)`` 0 kinematic (moves with its given velocity), 1 static (never moves),
+            2 dynamic (moved by forces and contacts; :mod:`jaxerode.rigid`).
     """
 
     phi: Float[Array, "b ..."]
@@ -64,6 +66,7 @@ class Bodies(eqx.Module):
     velocity: Float[Array, "b d"]
     angular_velocity: Float[Array, "b w"]
     active: Bool[Array, " b"]
+    kind: Int[Array, " b"]
 
     @property
     def capacity(self) -> int:
@@ -112,6 +115,7 @@ def empty(capacity: int, shape, dtype=None) -> Bodies:
         velocity=jnp.zeros((capacity, d), dtype),
         angular_velocity=jnp.zeros((capacity, 1 if d == 2 else 3), dtype),
         active=jnp.zeros((capacity,), bool),
+        kind=jnp.zeros((capacity,), jnp.int32),
     )
 
 
@@ -147,6 +151,7 @@ def add_body(
     density=1.0,
     velocity=None,
     angular_velocity=None,
+    kind="kinematic",
 ) -> tuple[Bodies, int]:
     """Put a body in the first free slot (host side); grows the capacity (doubling) when full.
 
@@ -159,6 +164,8 @@ def add_body(
         density: a number or an array like ``phi`` (mass / length^3).
         velocity: rigid velocity of the frame origin (length/time).
         angular_velocity: rigid angular velocity of the frame (rad/time).
+        kind: ``"kinematic"`` (moves with its given velocity), ``"static"`` or ``"dynamic"``
+            (:mod:`jaxerode.rigid`).
 
     Returns ``(bodies, index)``. Growing the capacity changes array shapes (one recompilation).
     """
@@ -203,8 +210,22 @@ def add_body(
         velocity=put(bodies.velocity, v),
         angular_velocity=put(bodies.angular_velocity, w),
         active=bodies.active.at[i].set(True),
+        kind=bodies.kind.at[i].set(_kind_code(kind)),
     )
     return bodies, i
+
+
+KIND_NAMES = ("kinematic", "static", "dynamic")
+
+
+def _kind_code(kind) -> int:
+    if isinstance(kind, str):
+        if kind not in KIND_NAMES:
+            raise ValueError(f"body kind must be one of {list(KIND_NAMES)}, got {kind!r}")
+        return KIND_NAMES.index(kind)
+    if int(kind) not in (0, 1, 2):
+        raise ValueError(f"body kind must be 0, 1 or 2, got {kind!r}")
+    return int(kind)
 
 
 def remove_body(bodies: Bodies, index: int) -> Bodies:

@@ -470,6 +470,7 @@ class OutputFolder:
         self, scene: Scene, path: str | os.PathLike, *, resume: bool = False, overwrite: bool = False
     ):
         self.scene, self.path = scene, os.fspath(path)
+        self.splits: list[dict] = []  # the bodies' splits so far (the checkpoint carries them)
         self.resume, self.overwrite = resume, overwrite
         self.frames_dir = os.path.join(self.path, "frames")
         self.preview_dir = os.path.join(self.path, "preview")
@@ -646,13 +647,22 @@ class OutputFolder:
             "fingerprint": self.scene.fingerprint,
             "scene": self.scene.name,
             "records": records,
+            "splits": list(self.splits),
         }
 
-    def load_checkpoint(self) -> tuple[world.State, int, list] | None:
+    def load_checkpoint(self, relayout=None) -> tuple[world.State, int, list] | None:
         """``(state, frame, records)`` of the folder's checkpoint, or None when there is none;
-        :class:`~jaxerode.scene.SceneError` when another scene wrote it."""
+        :class:`~jaxerode.scene.SceneError` when another scene wrote it. Bodies that split before
+        the checkpoint are laid out again first (``relayout(scene, split_records) -> scene``), so
+        that the checkpoint's bodies fit ``self.scene``."""
         if not os.path.exists(self.checkpoint):
             return None
+        with np.load(self.checkpoint) as data:
+            early = json.loads(str(data["__meta__"])) if "__meta__" in data else {}
+        splits = [r for r in early.get("splits", []) if int(r["frame"]) <= int(early.get("frame", -1))]
+        if splits and relayout is not None and early.get("fingerprint") == self.scene.fingerprint:
+            self.scene = relayout(self.scene, splits)
+            self.splits = list(splits)
         state, m = load_checkpoint(self.checkpoint, self.scene.state)
         if m.get("fingerprint") != self.scene.fingerprint:
             raise SceneError(

@@ -38,7 +38,7 @@ import numpy as np
 from . import bodies as solid
 from . import _boundary as bc
 from . import _density as density_fields
-from . import laws, levelset, _settings as settings
+from . import laws, levelset, rigid as rigid_mod, _settings as settings
 from . import _shapes as prim
 from ._fluid.pressure import PressureConfig
 from ._frame import Frame, rotation_matrix
@@ -988,7 +988,24 @@ BODY = {
     "erosion": Key(optional_table(BODY_EROSION)),
     "acid": Key(optional_table(BODY_ACID)),
     "ground": Key(boolean(), False),
+    "kind": Key(string(rigid_mod.KINDS), "kinematic"),
 }
+
+# Rigid dynamics (``[rigid]``) and splitting into pieces (``[split]``).
+RIGID = {
+    **settings_keys(
+        rigid_mod.RigidConfig,
+        "substeps",
+        "contact_points",
+        "pairs",
+        "walls",
+        "buoyancy",
+        "fluid_forces",
+        "coupling",
+    ),
+    **constants_keys(rigid_mod.CONSTANTS),
+}
+SPLIT = settings_keys(rigid_mod.SplitConfig, "every", "min_cells", "into")
 
 
 def law_table(law) -> dict[str, Key]:
@@ -1019,6 +1036,8 @@ TOP = {
     "sediment": Key(optional_table(SEDIMENT)),
     "acid": Key(optional_table(ACID)),
     "bubbles": Key(optional_table(BUBBLES)),
+    "rigid": Key(optional_table(RIGID)),
+    "split": Key(optional_table(SPLIT)),
     "output": Key(table(OUTPUT), {}),
 }
 
@@ -1047,6 +1066,8 @@ SECTIONS = {
     "acid.reaction": REACTION,
     "bodies.acid": BODY_ACID,
     "bubbles": BUBBLES,
+    "rigid": RIGID,
+    "split": SPLIT,
     "output": OUTPUT,
 }
 
@@ -1077,7 +1098,8 @@ class Scene:
             [output], [scene]) and of the files it reads; ``resume`` refuses a checkpoint of a
             different scene.
         bodies: the ``[[bodies]]`` in order (names, stack slots, cells, speeds); their level sets
-            are in ``state.bodies``.
+            are in ``state.bodies``. Pieces split off a body join them (``BodyInfo.parent``).
+        split: the outer loop's splitting of bodies into pieces (``[split]``), or None.
     """
 
     name: str
@@ -1094,6 +1116,7 @@ class Scene:
     output: Output
     fingerprint: str
     bodies: tuple[BodyInfo, ...] = ()
+    split: rigid_mod.SplitConfig | None = None
 
     @property
     def cfl(self) -> float:
@@ -1341,6 +1364,7 @@ def _build(raw, checked: Checked) -> Scene:
     )
     pressure = PressureConfig(**fluid["pressure"])
     nu = fluid["viscosity"]
+    rigid, rigid_params = _rigid(top["rigid"], top["bodies"], top["solids"], raw, ctx)
     try:
         config = Config(
             grid,
@@ -1364,6 +1388,7 @@ def _build(raw, checked: Checked) -> Scene:
             acid=acid,
             bubbles=bubbles,
             laws=built.laws,
+            rigid=rigid,
         )
     except ValueError as e:  # the checks above should catch everything first; never show a traceback
         raise SceneError(_one_line(f"{source}: {e}")) from None
@@ -1387,6 +1412,7 @@ def _build(raw, checked: Checked) -> Scene:
         **({} if sediment is None else {"sediment": sediment_params}),
         **({} if acid is None else {"acid": acid_params}),
         **({"laws": built.law_params} if built.laws else {}),
+        **({} if rigid is None else {"rigid": rigid_params}),
         **bubble_params,
     )
     u0 = None
@@ -1422,6 +1448,7 @@ def _build(raw, checked: Checked) -> Scene:
         output=checked.output,
         fingerprint=_fingerprint(raw, ctx.files),
         bodies=built.info,
+        split=_split(top["split"], [f["name"] for f in fields], ctx),
     )
 
 
@@ -1813,6 +1840,8 @@ class BodyInfo:
         ground: whether it catches sediment (``ground = true``, paper 5.2).
         reacts: whether it has an ``acid`` table (paper 5.3).
         laws: the registered surface laws whose tables it has (:mod:`jaxerode.laws`).
+        kind: ``"kinematic"``, ``"static"`` or ``"dynamic"`` (:mod:`jaxerode.rigid`).
+        parent: the body this one split from (paper 4.3), or None.
     """
 
     name: str
@@ -1824,6 +1853,8 @@ class BodyInfo:
     ground: bool = False
     reacts: bool = False
     laws: tuple[str, ...] = ()
+    kind: str = "kinematic"
+    parent: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -2099,6 +2130,8 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
         names.append(name)
     if not solids_t["rigid_motion"]:
         for i, b in enumerate(bodies_t):
+            if b["kind"] == "dynamic":
+                ctx.fail(f"bodies[{i}].kind", b["kind"], "needs solids.rigid_motion = true")
             for k in ("velocity", "angular_velocity"):
                 v = b[k]
                 if v is not None and np.any(np.asarray(v) != 0):
@@ -2195,6 +2228,7 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
             density=rho,
             velocity=b["velocity"],
             angular_velocity=None if w is None else np.atleast_1d(np.asarray(w, np.float64)),
+            kind=b["kind"],
         )
         speed[slot] = b["speed"]
         if b["erosion"] is not None:
@@ -2216,6 +2250,7 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
                 b["ground"],
                 b["acid"] is not None,
                 tuple(name for name in used if b[name] is not None),
+                b["kind"],
             )
         )
     eroding = any(b.erodes for b in info)
@@ -2228,6 +2263,34 @@ def _build_bodies(solids_t, bodies_t, raw, grid: Grid, ctx) -> _BuiltBodies:
         tuple(laws.REGISTRY[name]() for name in used),
         law_params,
     )
+
+
+def _rigid(rigid_t, bodies_t, solids_t, raw, ctx):
+    """``Config.rigid`` and the contact constants: on when ``[rigid]`` is given or a body is
+    dynamic."""
+    dynamic = any(b["kind"] == "dynamic" for b in bodies_t)
+    if rigid_t is None and not dynamic:
+        return None, None
+    if not bodies_t:
+        ctx.fail("rigid", raw.get("rigid"), "there are no [[bodies]] for these settings")
+    if not solids_t["rigid_motion"]:
+        ctx.fail("solids.rigid_motion", False, "must be true for [rigid] (the bodies move by their dynamics)")
+    rigid_t = rigid_t or read_table({}, RIGID, "rigid", ctx)
+    cfg = rigid_mod.RigidConfig(**{k: rigid_t[k] for k in dataclass_fields(rigid_mod.RigidConfig)})
+    return cfg, {k: rigid_t[k] for k in rigid_mod.CONSTANTS}
+
+
+def dataclass_fields(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def _split(split_t, fields, ctx):
+    """The outer loop's :class:`jaxerode.rigid.SplitConfig`, or None."""
+    if split_t is None:
+        return None
+    if split_t["into"] is not None and split_t["into"] not in fields:
+        ctx.fail("split.into", split_t["into"], f"names no field (the fields are {list(fields)})")
+    return rigid_mod.SplitConfig(**split_t)
 
 
 def _pad_edge(values: np.ndarray, shape) -> np.ndarray:

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _topology as topology
 from . import _world as world
 from .outputs import CHECKPOINT, OutputFolder, frame_record
 from .scene import Scene, check_time
@@ -29,6 +30,7 @@ from .timestep import (
     advance,
     levelset_limit,
     levelset_rates,
+    retry_substeps,
     speed_bound,
     substeps,
     surface_speeds,
@@ -214,9 +216,17 @@ def run(
         return _run(scene, folder, total, progress, wall0)
 
 
+def _relayout(scene: Scene, splits: list) -> Scene:
+    """``scene`` with the bodies of the recorded splits laid out (capacity, constants, names)."""
+    for r in splits:
+        scene = topology.layout(scene, topology.Split.from_record(r))
+    return scene
+
+
 def _run(scene: Scene, folder: OutputFolder, total: int, progress: bool, wall0: float) -> dict:
+    loaded = folder.load_checkpoint(_relayout) if folder.resume else None
+    scene = folder.scene
     config, params = scene.config, scene.params
-    loaded = folder.load_checkpoint() if folder.resume else None
     dtype = scene.state.pressure.dtype
 
     state, done, records, resumed_from = scene.state, 0, [], None
@@ -248,11 +258,25 @@ def _run(scene: Scene, folder: OutputFolder, total: int, progress: bool, wall0: 
         "resumed_from": resumed_from,
         "warnings": [],
     }
-    if scene.bodies:
-        summary["bodies"] = [
-            {"name": b.name, "slot": b.slot, "cells": list(b.cells), "speed": b.speed} for b in scene.bodies
+
+    def body_list():
+        return [
+            {
+                "name": b.name,
+                "slot": b.slot,
+                "cells": list(b.cells),
+                "speed": b.speed,
+                "kind": b.kind,
+                **({"parent": b.parent} if b.parent else {}),
+            }
+            for b in folder.scene.bodies
         ]
+
+    if scene.bodies:
+        summary["bodies"] = body_list()
         summary["mass_properties"] = scene.output.mass_properties
+    if scene.split is not None:
+        summary["splits"] = list(folder.splits)
     limit = jnp.asarray(scene.max_cfl, dtype)
     bar = _Progress(total, progress)
     steps_run, step_time, compile_time = 0, 0.0, 0.0
@@ -260,6 +284,8 @@ def _run(scene: Scene, folder: OutputFolder, total: int, progress: bool, wall0: 
     def finish(status, error=None):
         host_step = int(records[-1]["step"]) if records else 0
         summary["files"] = [os.path.relpath(p, folder.path) for p in folder.finish()]
+        if folder.scene.bodies:
+            summary["bodies"] = body_list()
         summary.update(
             status=status,
             error=error,
@@ -324,19 +350,28 @@ def _run(scene: Scene, folder: OutputFolder, total: int, progress: bool, wall0: 
                     "velocity",
                     int(state.step),
                 )
-            dt = scene.dt if scene.dt is not None else scene.frame_dt / n
             t0_frame, step0 = (k - 1) * scene.frame_dt, int(state.step)
-            # Each frame starts at exactly (k - 1) frame_dt: no round-off drift over long runs.
-            state = eqx.tree_at(
-                lambda s: (s.dt, s.t), state, (jnp.asarray(dt, dtype), jnp.asarray(t0_frame, dtype))
-            )
-            s0 = time.perf_counter()
-            new, peak, first, ls_peak, ls_first = advance(
-                state, params, jnp.asarray(n, jnp.int32), limit, config=config
-            )
-            host = jax.device_get(new)
-            step_time += time.perf_counter() - s0
-            steps_run += n
+            while True:
+                dt = scene.dt if scene.dt is not None else scene.frame_dt / n
+                # Each frame starts at exactly (k - 1) frame_dt: no round-off drift over long runs.
+                state = eqx.tree_at(
+                    lambda s: (s.dt, s.t), state, (jnp.asarray(dt, dtype), jnp.asarray(t0_frame, dtype))
+                )
+                s0 = time.perf_counter()
+                new, peak, first, ls_peak, ls_first = advance(
+                    state, params, jnp.asarray(n, jnp.int32), limit, config=config
+                )
+                host = jax.device_get(new)
+                step_time += time.perf_counter() - s0
+                steps_run += n
+                ls_over = int(ls_first) >= 0 or (
+                    host.levelset_cfl is not None and float(host.levelset_cfl) > levelset_limit(config)
+                )
+                over = max(float(peak) if int(first) >= 0 else 0.0, math.inf if ls_over else 0.0)
+                again = retry_substeps(scene, n, over)
+                if again is None or _nan_error(host, scene, k, t0_frame, step0, dt) is not None:
+                    break
+                n = again  # the flow outgrew the frame's bound: take the frame again, finer
             err = _nan_error(host, scene, k, t0_frame, step0, dt)
             if err is not None:
                 raise err
@@ -358,6 +393,19 @@ def _run(scene: Scene, folder: OutputFolder, total: int, progress: bool, wall0: 
                 )
             warn_unconverged(k, np.asarray(state.unconverged), np.asarray(host.unconverged), host)
             state = new
+            if scene.split is not None and k % scene.split.every == 0:
+                split_scene, split_state, events = topology.split_bodies(scene, state, k)
+                if events:
+                    scene, state = split_scene, split_state
+                    config, params = scene.config, scene.params
+                    folder.scene = scene
+                    host = jax.device_get(state)
+                    for e in events:
+                        folder.splits.append(e.record())
+                        pieces = ", ".join(f"{n} ({m:.4g})" for n, _, m in e.pieces)
+                        lost = f"; {e.removed:.3g} removed in small pieces" if e.removed else ""
+                        bar.warn(f"frame {k}: body {e.parent!r} split into {pieces}{lost}")
+                    summary["splits"] = list(folder.splits)
             records.append(frame_record(host, scene, k, n, dt, float(peak), float(ls_peak)))
             if k % scene.output.every == 0 or k == total:
                 folder.write_frame(host, k)

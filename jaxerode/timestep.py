@@ -84,6 +84,20 @@ def speed_bound(
     return s
 
 
+# Rigid substeps per contact time constant: velocity Verlet on a critically damped penalty
+# contact is accurate (and far from its stability limit, 2 / omega) at tau / 4 per substep.
+RIGID_SUBSTEPS_PER_TIMECONST = 4
+
+
+def rigid_dt(config: world.Config, params: world.Params | None) -> float:
+    """The longest fluid step (s) at which the rigid substeps resolve the contacts: ``substeps *
+    timeconst / 4`` (:mod:`jaxerode.rigid`); infinite without ``Config.rigid``."""
+    if config.rigid is None or params is None or params.rigid is None:
+        return math.inf
+    tau = float(params.rigid.timeconst)
+    return config.rigid.substeps * tau / RIGID_SUBSTEPS_PER_TIMECONST
+
+
 def _phenomena(config: world.Config) -> bool:
     """Whether a surface law other than the bodies' own constant speeds acts (erosion,
     deposition, acid, a registered law): the surface speeds then come from the state."""
@@ -177,6 +191,9 @@ def _stable_substeps(scene, speed, state, params, cfl) -> int:
     """The fewest steps per frame that keep the fluid's CFL number within ``cfl`` at ``speed`` and
     the bodies' level-set CFL numbers within ``solids.cfl``."""
     n = _fluid_substeps(scene, speed, cfl)
+    bound = rigid_dt(scene.config, scene.params if params is None else params)
+    if math.isfinite(bound):
+        n = max(n, math.ceil(scene.frame_dt / bound * (1 - 1e-9)))
     settings = scene.config.bodies
     if settings is not None and scene.config.moves_surfaces:
         state = scene.state if state is None else state
@@ -254,6 +271,12 @@ def check_fixed_dt(
         fail(
             f"CFL number dt * {speed:g} (max speed) / {h:g} (min spacing) = {c:.3g} "
             f"exceeds time.cfl = {config.cfl:g}",
+        )
+    bound = rigid_dt(config, params)
+    if dt > bound * (1 + 1e-9):
+        fail(
+            f"the contacts need dt <= rigid.substeps * rigid.timeconst / {RIGID_SUBSTEPS_PER_TIMECONST} "
+            f"= {bound:.4g}; lower time.dt, or raise rigid.substeps or rigid.timeconst",
         )
     settings = config.bodies
     if params is None or settings is None or not settings.move_surfaces:
@@ -362,11 +385,24 @@ def frame_substeps(scene, state: world.State, params: world.Params | None = None
     return fixed if fixed >= need else max(need, fixed)
 
 
+def retry_substeps(scene, n: int, peak: float) -> int | None:
+    """The steps to take a frame again with, when its ``n`` steps passed ``time.max_cfl`` (CFL
+    number ``peak``; infinite for a level-set CFL number past ``solids.cfl``) with an adaptive
+    step: ``2 n`` while that stays within ``time.max_substeps``, else None (the run stops as
+    unstable). A flow can outgrow the bound chosen at the frame's start: a body that starts to
+    fall pushes the fluid out of a gap many times faster than it moves itself, and the acid it
+    brings speeds up the reaction."""
+    if scene.dt is not None or not peak > scene.max_cfl or 2 * n > scene.max_substeps:
+        return None
+    return 2 * n
+
+
 def plan(scene, params: world.Params | None = None, frames: int | None = None, state=None) -> Plan:
     """The :class:`Plan` of ``frames`` frames (default the scene's) of ``scene`` from ``state``
     (default its initial state) at constants ``params`` (default its own): the steps
     :func:`frame_substeps` picks at each frame's start, found by simulating the frames (one
-    forward run, not differentiated). Where the simulation goes NaN, the frames after keep the
+    forward run, not differentiated), each frame taken again with twice the steps where a run
+    would (:func:`retry_substeps`). Where the simulation goes NaN, the frames after keep the
     last count (a rollout there is NaN in any case)."""
     params = scene.params if params is None else params
     state = scene.state if state is None else state
@@ -380,13 +416,22 @@ def plan(scene, params: world.Params | None = None, frames: int | None = None, s
         except FloatingPointError:
             counts += [counts[-1] if counts else 1] * (frames - len(counts))
             break
+        start = state
+        while True:
+            state = eqx.tree_at(
+                lambda s: (s.dt, s.t),
+                start,
+                (jnp.asarray(scene.frame_dt / n, dtype), jnp.asarray((k - 1) * scene.frame_dt, dtype)),
+            )
+            state, peak, _, ls_peak, _ = advance(
+                state, params, jnp.asarray(n, jnp.int32), limit, config=scene.config
+            )
+            ls_over = (
+                float(ls_peak) > levelset_limit(scene.config) if state.levelset_cfl is not None else False
+            )
+            again = retry_substeps(scene, n, math.inf if ls_over else float(peak))
+            if again is None:
+                break
+            n = again
         counts.append(n)
-        if k == frames:
-            break
-        state = eqx.tree_at(
-            lambda s: (s.dt, s.t),
-            state,
-            (jnp.asarray(scene.frame_dt / n, dtype), jnp.asarray((k - 1) * scene.frame_dt, dtype)),
-        )
-        state = advance(state, params, jnp.asarray(n, jnp.int32), limit, config=scene.config)[0]
     return Plan(float(scene.frame_dt), tuple(counts))

@@ -12,7 +12,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The public submodules that __all__ names: they have pages of their own (docs/api/<name>.md).
-SUBMODULES = {"bodies", "laws", "levelset", "meshes", "outputs", "scene", "simulate", "timestep"}
+SUBMODULES = {"bodies", "laws", "levelset", "meshes", "outputs", "rigid", "scene", "simulate", "timestep"}
 
 
 def _all(path: str) -> list[str]:

@@ -101,7 +101,7 @@ def test_the_public_api_exports_what_users_need_with_docstrings():
         obj = getattr(je, name)
         assert (obj.__doc__ or "").strip(), f"jaxerode.{name} has no docstring"
     # every module is public (documented, docs/api/<name>.md) or named as internal (a leading _)
-    public = {"bodies", "laws", "levelset", "meshes", "outputs", "scene", "simulate", "timestep"}
+    public = {"bodies", "laws", "levelset", "meshes", "outputs", "rigid", "scene", "simulate", "timestep"}
     for path in (ROOT / "jaxerode").iterdir():
         if path.name.startswith("__") or path.name == "scenes" or not (path.suffix == ".py" or path.is_dir()):
             continue

@@ -308,6 +308,8 @@ SECTIONS_DOCUMENTED = [
     ("acid.reaction", sc.REACTION),
     ("bodies[i].acid", sc.BODY_ACID),
     ("bubbles", sc.BUBBLES),
+    ("rigid", sc.RIGID),
+    ("split", sc.SPLIT),
     ("boundaries.<side>", sc.SIDE),
     ("fields", sc.FIELD),
     ("output", sc.OUTPUT),
