@@ -61,6 +61,7 @@ nav:
       - Differentiating a simulation: differentiating.md
       - Fitting: fitting.md
       - Writing a surface law: surface-laws.md
+      - Rigid bodies and splitting: rigid-bodies.md
   - Examples:
       - examples.md
       - The flume: examples/flume.md
@@ -68,6 +69,7 @@ nav:
       - Pitting: examples/pitting.md
       - The tablet: examples/tablet.md
       - The pillars: examples/pillars.md
+      - Tumbling pieces: examples/tumble.md
       - Fitting: examples/fitting.md
       - Differentiating a plume: examples/differentiate_plume.md
   - API reference:

@@ -4,7 +4,7 @@ registered through the ``jaxerode.commands`` entry point, so the core never impo
     jaxerode fit SCENE --target FILE[:BODY][@TIME] [--target ...] --free erosion.k,erosion.tau_c
                  --out DIR [--start erosion.k=0.01,...] [--range erosion.tau_c=0.1:10,...]
                  [--starts N] [--body NAME] [--camera SPEC] [--pixels ROWS,COLS]
-                 [--residual sdf|occupancy|surface] [--solver NAME] [--mode fwd|bwd]
+                 [--residual sdf|occupancy|surface|pose] [--solver NAME] [--mode fwd|bwd]
                  [--max-steps N] [--intervals] [--quiet]
     jaxerode fit SCENE --list-free
 
@@ -65,9 +65,10 @@ def register(sub) -> None:
     f.add_argument(
         "--residual",
         default="sdf",
-        choices=("sdf", "occupancy", "surface"),
+        choices=("sdf", "occupancy", "surface", "pose"),
         help="how shapes are compared (default sdf); surface: two-sided, and mesh or outline targets "
-        "also compare the simulated surface against their distance",
+        "also compare the simulated surface against their distance; pose: a frame file's target is "
+        "the body's pose (position and orientation), for rigid-body constants",
     )
     f.add_argument(
         "--solver",
@@ -241,7 +242,9 @@ def run(args) -> int:
         g = scene.config.grid
         domain = (tuple(g.origin), tuple(o + n * h for o, n, h in zip(g.origin, g.shape, g.spacing)))
         # --residual surface: mesh and outline targets become two-sided (their distance too)
-        mesh_as = "surface" if args.residual == "surface" else "points"
+        mesh_as = {"surface": "surface", "pose": "pose"}.get(args.residual, "points")
+        if mesh_as == "pose" and not (path.lower().endswith(".npz") and frame_bodies(path)):
+            raise ValueError(f"--residual pose: {path} is not a frame file of jaxerode run")
         target = Target.from_file(
             path, when, bodies, info.slot, camera=camera, body=body, bounds=domain, mesh_as=mesh_as
         )
@@ -262,7 +265,7 @@ def run(args) -> int:
     if unknown:
         raise ValueError(f"--start or --range names {', '.join(unknown)}, which --free does not free")
     spec = {n: {"start": starts.get(n), "bounds": ranges.get(n)} for n in free}
-    problem = Problem(scene, spec, targets, residual=args.residual)
+    problem = Problem(scene, spec, targets, residual="sdf" if args.residual == "pose" else args.residual)
     plan = problem.plan
     say(
         f"plan: {plan.steps()} steps over {plan.frames} frames of {plan.frame_dt:g} s (as jaxerode run takes them)"
@@ -320,6 +323,8 @@ def run(args) -> int:
     from . import losses
 
     for i, (t, b, b0) in enumerate(zip(problem.targets, sims, starts_sim)):
+        if t.kind == "pose":  # no shape to draw: the shapes at the target's pose are the fit's own
+            continue
         if t.kind == "silhouette":
             h = float(problem._h[t.slot])
             fit_mask = np.asarray(losses.silhouette(b, t.slot, t.camera, h, problem.samples))

@@ -144,6 +144,8 @@ def fitted_scene(raw: dict, scene: sc.Scene, values: dict, out_dir: str, stem: s
             continue
         if parts[0] == "sediment":
             raw.setdefault("sediment", {})[parts[1]] = float(value)
+        elif parts[0] == "rigid":
+            raw.setdefault("rigid", {})[parts[1]] = float(value)
         elif parts[0] == "fields":
             for f in raw.get("fields", []):
                 if f.get("name") == parts[1]:

@@ -126,7 +126,7 @@ def layout(scene, split: Split):
     """``scene`` after ``split``: capacity, constants and :class:`~jaxerode.scene.BodyInfo` of its
     pieces (the state's level sets are :func:`split_bodies`' business; on ``--resume`` they come
     from the checkpoint)."""
-    need = 1 + max(s for _, s, _ in split.pieces)
+    need = 1 + max((s for _, s, _ in split.pieces), default=split.slot)
     cap = scene.config.bodies.capacity
     while cap < need:
         cap *= 2

@@ -664,7 +664,9 @@ def step(state: State, params: Params, config: Config) -> State:
     if bodies is not None and config.moves_surfaces and settings.reinit_every:
         bodies = jax.lax.cond(
             (state.step + 1) % settings.reinit_every == 0,
-            lambda b: solid.reinitialise(b, settings.reinit_iterations, settings.scheme),
+            lambda b: solid.reinitialise(
+                b, settings.reinit_iterations, settings.scheme, laws_mod.acting(config, params)
+            ),
             lambda b: b,
             bodies,
         )

@@ -554,8 +554,10 @@ def advance_surfaces(bodies: Bodies, speed, dt, settings: BodySettings, velocity
     return eqx.tree_at(lambda b: b.phi, bodies, phi), sub * rate
 
 
-def reinitialise(bodies: Bodies, iterations: int, scheme: str = "weno5") -> Bodies:
-    """Reinitialise every active body's level set (see :func:`jaxerode.levelset.reinitialise`)."""
+def reinitialise(bodies: Bodies, iterations: int, scheme: str = "weno5", only=None) -> Bodies:
+    """Reinitialise every active body's level set (see :func:`jaxerode.levelset.reinitialise`),
+    or with ``only`` (``(capacity,)`` bools) those it marks."""
     phi = jax.vmap(lambda p, h: levelset.reinitialise(p, h, iterations, scheme))(bodies.phi, bodies.spacing)
-    phi = jnp.where(bodies.active.reshape((-1,) + (1,) * bodies.ndim), phi, bodies.phi)
+    keep = bodies.active if only is None else bodies.active & only
+    phi = jnp.where(keep.reshape((-1,) + (1,) * bodies.ndim), phi, bodies.phi)
     return eqx.tree_at(lambda b: b.phi, bodies, phi)

@@ -290,6 +290,26 @@ def flow_moves(config) -> bool:
     return config.bodies.move_surfaces or any(law.moves() for law in others)
 
 
+def acting(config, params):
+    """Per body slot (``(capacity,)`` bools), whether a surface law can move its surface: a
+    nonzero speed, erosion ``k``, acid ``A``, a ground body of deposition, or any registered law.
+    Only those are reinitialised: reinitialising a surface nothing moves can only shift it (a
+    pillar's top under a resting block)."""
+    cap = config.bodies.capacity
+    out = jnp.zeros((cap,), bool)
+    if params.body_speed is not None:
+        out = out | (params.body_speed != 0)
+    if config.erosion is not None and params.erosion is not None:
+        out = out | (params.erosion.k > 0)
+    if config.acid is not None and params.acid is not None:
+        out = out | (params.acid.A > 0)
+    if config.sediment is not None:
+        out = out | jnp.isin(jnp.arange(cap), jnp.asarray(config.sediment.ground, jnp.int32))
+    if config.laws:
+        out = jnp.ones((cap,), bool)
+    return out
+
+
 def _sum(parts):
     parts = [p for p in parts if p is not None]
     if not parts:

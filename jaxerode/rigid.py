@@ -55,6 +55,8 @@ from ._grid import sample as grid_sample
 from ._settings import Constant, check, setting
 
 KINDS = ("kinematic", "static", "dynamic")
+# The sticking friction's stiffness over a body's own mass, at most (see friction_forces).
+STIFF_RATIO = 1e3
 KINEMATIC, STATIC, DYNAMIC = 0, 1, 2
 
 
@@ -651,6 +653,11 @@ def friction_forces(bodies, motion, points, share, contacts: Contacts, params: R
     proj = jnp.eye(d, dtype=dtype) - normal[..., :, None] * normal[..., None, :]  # (b, P, k, d, d)
     cond = mu * fn / eps  # (b, P, k): the sticking conductance
     arms = points - motion.centre[:, None]
+    # Bound the stiff part at STIFF_RATIO times a body's own inertia, so that the solve stays
+    # well conditioned in float32 (the creep below the friction angle stays far under eps).
+    inv_m = jnp.where(dynamic, 1.0 / jnp.where(dynamic, motion.mass, 1.0), 0.0)
+    load = step * jnp.sum(cond, axis=(1, 2)) * inv_m
+    cond = cond * jnp.minimum(1.0, STIFF_RATIO / jnp.maximum(load, 1e-30))[:, None, None]
     jac = _point_jacobian(arms)  # (b, k, d, n)
     mass = jnp.where(dynamic, motion.mass, 1.0)
     if d == 2:

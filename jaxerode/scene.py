@@ -2276,11 +2276,11 @@ def _rigid(rigid_t, bodies_t, solids_t, raw, ctx):
     if not solids_t["rigid_motion"]:
         ctx.fail("solids.rigid_motion", False, "must be true for [rigid] (the bodies move by their dynamics)")
     rigid_t = rigid_t or read_table({}, RIGID, "rigid", ctx)
-    cfg = rigid_mod.RigidConfig(**{k: rigid_t[k] for k in dataclass_fields(rigid_mod.RigidConfig)})
+    cfg = rigid_mod.RigidConfig(**{k: rigid_t[k] for k in _dataclass_fields(rigid_mod.RigidConfig)})
     return cfg, {k: rigid_t[k] for k in rigid_mod.CONSTANTS}
 
 
-def dataclass_fields(cls) -> tuple[str, ...]:
+def _dataclass_fields(cls) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls))
 
 

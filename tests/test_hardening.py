@@ -155,6 +155,11 @@ def test_no_integer_key_can_overflow_an_int32():
         "bubbles.seed",
         "output.every",
         "output.preview_scale",
+        "rigid.substeps",
+        "rigid.contact_points",
+        "rigid.pairs",
+        "split.every",
+        "split.min_cells",
     }
     ctx = sc._Ctx("probe.toml", ndim=2, fields=("a",))
     for path, (key, probe) in found.items():

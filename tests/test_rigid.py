@@ -382,3 +382,56 @@ def test_figure_2_the_block_splits_into_two_halves_that_fall_and_turn(tmp_path):
     # the pillars stayed
     assert np.allclose(last["bodies/left_pillar/translation"], [0.27, 0.1])
     assert (tmp_path / "contours" / "frame_00013.svg").read_text().count("M") >= 4
+
+
+TWO_PIECES = """
+[grid]
+shape = [24, 16]
+size = [0.48, 0.32]
+[time]
+frames = 4
+frame_dt = 0.02
+[fluid]
+gravity = [0.0, -9.81]
+[solids]
+capacity = 1
+[[bodies]]
+name = "rock"
+cells = [24, 8]
+spacing = 0.01
+position = [0.24, 0.1]
+kind = "dynamic"
+density = 2000.0
+angular_velocity = 1.0
+shape = { type = "union", shapes = [
+  { type = "box", centre = [-0.06, 0.0], half_size = [0.04, 0.03] },
+  { type = "box", centre = [0.07, 0.0], half_size = [0.03, 0.03] } ] }
+[rigid]
+timeconst = 0.01
+[split]
+min_cells = 4
+"""
+
+
+def test_split_pieces_survive_a_resume(tmp_path):
+    """A body in two pieces splits after frame 1, growing the stack (capacity 1 -> 2); a run
+    stopped after frame 2 and resumed ends where an uninterrupted run ends."""
+    from jaxerode import simulate
+    from jaxerode.scene import parse_scene
+
+    scene = parse_scene(tomllib.loads(TWO_PIECES), "two.toml")
+    whole = simulate.run(scene, tmp_path / "whole", progress=False)
+    assert [s["pieces"][1]["name"] for s in whole["splits"]] == ["rock.1"] and whole["splits"][0][
+        "frame"
+    ] == 1
+    simulate.run(scene, tmp_path / "part", progress=False, frames=2)
+    resumed = simulate.run(scene, tmp_path / "part", progress=False, resume=True)
+    assert resumed["resumed_from"] == 2 and resumed["splits"] == whole["splits"]
+    assert [b["name"] for b in resumed["bodies"]] == ["rock", "rock.1"]
+    a = np.load(tmp_path / "whole" / "frames" / "frame_00004.npz")
+    b = np.load(tmp_path / "part" / "frames" / "frame_00004.npz")
+    for name in ("rock", "rock.1"):
+        for key in ("translation", "rotation", "phi"):
+            np.testing.assert_allclose(
+                b[f"bodies/{name}/{key}"], a[f"bodies/{name}/{key}"], rtol=0, atol=1e-6
+            )
