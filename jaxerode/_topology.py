@@ -15,6 +15,7 @@ fluid cell of their centre of mass) or is reported as removed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import equinox as eqx
@@ -157,30 +158,58 @@ def pieces_of(phi: np.ndarray, min_cells: int):
     return labels, keep, small
 
 
-def piece_level_set(phi: np.ndarray, labels: np.ndarray, label: int, spacing) -> np.ndarray:
-    """The level set of piece ``label``: the parent's ``phi`` where the nearest inside cell is the
-    piece's, elsewhere the distance to the piece (cell centres, less half a cell); local length."""
+# Cells of margin around a piece's box where its level set is computed exactly; farther out
+# the distance to the box stands in (a lower bound of the distance to the piece, and positive).
+MARGIN = 8
+
+
+def piece_level_set(phi: np.ndarray, labels: np.ndarray, label: int, spacing, box=None) -> np.ndarray:
+    """The level set of piece ``label`` (local length): within ``MARGIN`` cells of the piece's box
+    (``box``, slices; default from the labels) the parent's ``phi`` where the piece is the
+    nearest piece, else the distance to the piece (cell centres, less half a cell); farther out
+    the distance to the box."""
     from scipy import ndimage
 
-    inside = labels > 0
-    mine = labels == label
     h = np.asarray(spacing, np.float64)
-    # nearest inside cell of every cell, and the distance to the piece's own cells
-    _, nearest = ndimage.distance_transform_edt(~inside, sampling=h, return_indices=True)
-    owner = labels[tuple(nearest)]
-    dist = ndimage.distance_transform_edt(~mine, sampling=h) - 0.5 * float(np.min(h))
-    far = np.maximum(dist, 0.5 * float(np.min(h)))
-    return np.where(mine | ((owner == label) & ~inside), phi, far)
+    half = 0.5 * float(np.min(h))
+    if box is None:
+        box = ndimage.find_objects(labels == label)[0]
+    crop = tuple(slice(max(sl.start - MARGIN, 0), min(sl.stop + MARGIN, n)) for sl, n in zip(box, phi.shape))
+    lab = labels[crop]
+    mine = lab == label
+    others = (lab > 0) & ~mine
+    d_mine = ndimage.distance_transform_edt(~mine, sampling=h)
+    d_other = (
+        ndimage.distance_transform_edt(~others, sampling=h) if others.any() else np.full(lab.shape, np.inf)
+    )
+    near = mine | ((d_mine <= d_other) & ~others)
+    inner = np.where(near, phi[crop], np.maximum(d_mine - half, half))
+    # outside the crop: the distance from each cell centre to the piece's box of cell centres
+    idx = np.meshgrid(*[np.arange(n) for n in phi.shape], indexing="ij", sparse=True)
+    gap2 = 0.0
+    for a, (sl, ix) in enumerate(zip(box, idx)):
+        over = np.maximum(np.maximum(sl.start - ix, ix - (sl.stop - 1)), 0) * h[a]
+        gap2 = gap2 + over**2
+    out = np.broadcast_to(np.maximum(np.sqrt(gap2), half), phi.shape).astype(phi.dtype)
+    out[crop] = inner
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _mass_fn(_shape):
+    return jax.jit(lambda b: solid.mass_properties(b).mass)
 
 
 def _piece_masses(bodies_host, slot, phis) -> list[float]:
     """Smoothed masses (equation 4) of level sets ``phis`` on slot ``slot``'s grid and density."""
-    out = []
-    for p in phis:
-        one = jax.tree.map(lambda a: np.asarray(a)[slot : slot + 1], bodies_host)
-        one = eqx.tree_at(lambda b: b.phi, one, np.asarray(p, np.asarray(one.phi).dtype)[None])
-        out.append(float(solid.mass_properties(one).mass[0]))
-    return out
+    if not phis:
+        return []
+    one = jax.tree.map(lambda a: np.asarray(a)[slot : slot + 1], bodies_host)
+    stack = jax.tree.map(lambda a: np.repeat(a, len(phis), axis=0), one)
+    stack = eqx.tree_at(
+        lambda b: b.phi, stack, np.stack([np.asarray(p, np.asarray(one.phi).dtype) for p in phis])
+    )
+    return [float(m) for m in np.asarray(_mass_fn((len(phis),) + tuple(one.phi.shape[1:]))(stack))]
 
 
 def split_bodies(scene, state, frame: int):
@@ -201,11 +230,15 @@ def split_bodies(scene, state, frame: int):
         if len(keep) <= 1 and not small:
             continue
         spacing = np.asarray(host.spacing[i], np.float64)
-        phis = [piece_level_set(phi, labels, lab, spacing) for lab in keep]
+        from scipy import ndimage
+
+        boxes = ndimage.find_objects(labels)
+        phis = [piece_level_set(phi, labels, lab, spacing, boxes[lab - 1]) for lab in keep]
+        masses = _piece_masses(host, i, phis + ([phi] if small else []))
         removed = 0.0
         if small:
-            whole = _piece_masses(host, i, [phi])[0]
-            removed = max(whole - sum(_piece_masses(host, i, phis)), 0.0) if phis else whole
+            whole = masses.pop()
+            removed = max(whole - sum(masses), 0.0)
         bodies = state.bodies
         free = [s for s in range(scene.config.bodies.capacity) if not bool(np.asarray(bodies.active)[s])]
         taken = {b.slot for b in scene.bodies}
@@ -219,7 +252,6 @@ def split_bodies(scene, state, frame: int):
                 slots.append(next_slot)
                 next_slot += 1
         names = [info.name] + [f"{info.name}.{k}" for k in range(1, len(phis))]
-        masses = _piece_masses(host, i, phis)
         event = Split(frame, info.name, i, tuple(zip(names, slots, masses)), removed)
         scene = layout(dataclasses.replace(scene, state=state), event)
         state = _place_pieces(scene.state, i, slots, phis)

@@ -55,6 +55,13 @@ from ._grid import sample as grid_sample
 from ._settings import Constant, check, setting
 
 KINDS = ("kinematic", "static", "dynamic")
+# Substeps per contact time constant. A fluid step may be at most STABLE_PER_TIMECONST rigid
+# substeps per tau long (velocity Verlet on a critically damped contact is stable and damps a
+# landing at tau / 4); within config.substeps a step takes up to ACCURATE_PER_TIMECONST per tau,
+# where friction holds a block on a slope to a hundredth of a cell and a ball rolls at 5/7 g sin
+# to 1% (tests/test_rigid.py).
+STABLE_PER_TIMECONST = 4
+ACCURATE_PER_TIMECONST = 32
 # The sticking friction's stiffness over a body's own mass, at most (see friction_forces).
 STIFF_RATIO = 1e3
 KINEMATIC, STATIC, DYNAMIC = 0, 1, 2
@@ -65,10 +72,12 @@ class RigidConfig:
     """Static settings of the rigid dynamics (part of :class:`~jaxerode.Config`).
 
     Attributes:
-        substeps: rigid substeps per fluid step (contacts need about ``tau / 4`` per substep).
+        substeps: the most rigid substeps per fluid step; a step takes ``ceil(32 dt / tau)``
+            of them (fewer skipped), and a fluid step may be ``substeps * tau / 4`` long at most.
         contact_points: points per body tested for contact (on its surface).
-        pairs: the most body pairs (each way) tested per substep, nearest first; 0: all of them.
-            Pairs whose bounding spheres are more than two cells apart are never tested.
+        pairs: the most body pairs (each way) tested in a step, nearest first; 0: four per body
+            slot. Pairs whose bounding spheres are more than two cells (and what they can travel
+            in the step) apart are never tested.
         walls: the domain's non-periodic sides are walls for the bodies.
         buoyancy: Archimedes' force ``-rho_f V g`` on every dynamic body (the fluid fills the
             domain; its pressure holds no hydrostatic part, so buoyancy is added here).
@@ -438,14 +447,54 @@ class Contacts(eqx.Module):
     """The contacts of one pose: per probed body ``i`` and partner, at each of ``i``'s surface
     points, the normal (out of the partner), the normal force and the partner's velocity there.
 
-    Partners are the world's (walls, then obstacles: ``(b, P, k)`` arrays) and the other bodies
-    (``(b, b, k)``, partner ``j`` on the second axis)."""
+    Partners are the world's (walls, then obstacles: ``(b, P, k)`` arrays) and the bodies of the
+    tested pairs (``(M, k)`` arrays: pair ``m`` is ``i``'s points in body ``j``, see
+    :class:`Pairs`)."""
 
     world_normal: Float[Array, "b p k d"]
     world_fn: Float[Array, "b p k"]
     world_velocity: Float[Array, "b p k d"]
-    pair_normal: Float[Array, "b b k d"] | None
-    pair_fn: Float[Array, "b b k"] | None
+    pair_normal: Float[Array, "m k d"] | None
+    pair_fn: Float[Array, "m k"] | None
+
+
+class Pairs(eqx.Module):
+    """The body pairs tested in one fluid step: ``i``'s points in ``j``'s level set, and whether
+    each of the ``M`` entries is a live pair (entries past the live ones are padding)."""
+
+    i: Array
+    j: Array
+    live: Array
+
+
+def choose_pairs(bodies, motion, points, share, config: RigidConfig, dt) -> Pairs | None:
+    """The pairs worth testing over a step ``dt``: both active, one dynamic, and bounding spheres
+    (about the centre of mass, through the farthest surface point) less than two cells plus what
+    they can travel in ``dt`` apart; at most ``config.pairs`` (default ``4 b``), nearest first. A
+    body's work then grows with its neighbours, not with the stack."""
+    b = points.shape[0]
+    if b < 2:
+        return None
+    dynamic = bodies.active & (bodies.kind == DYNAMIC)
+    valid = share > 0
+    centre = jnp.where(dynamic[:, None], motion.centre, jnp.mean(points, axis=1))
+    reach = jnp.sqrt(jnp.max(jnp.where(valid, jnp.sum((points - centre[:, None]) ** 2, -1), 0.0), axis=1))
+    w = _angular(motion, dynamic, bodies)
+    speed = jnp.sqrt(jnp.sum(jnp.where(dynamic[:, None], motion.velocity, bodies.velocity) ** 2, -1))
+    speed = speed + jnp.sqrt(jnp.sum(w * w, -1)) * reach
+    gap = jnp.sqrt(jnp.sum((centre[:, None] - centre[None]) ** 2, -1)) - reach[:, None] - reach[None]
+    slack = 2.0 * jnp.max(jnp.min(bodies.spacing, axis=1) * bodies.frame.scale)
+    slack = slack + (speed[:, None] + speed[None]) * dt
+    ok = (
+        bodies.active[:, None]
+        & bodies.active[None]
+        & ~jnp.eye(b, dtype=bool)
+        & (dynamic[:, None] | dynamic[None])
+        & (gap < slack)
+    )
+    m = min(b * (b - 1), config.pairs if config.pairs else max(2, 4 * b))
+    order = jnp.argsort(jnp.where(ok, gap, jnp.inf).reshape(-1))[:m]
+    return Pairs(order // b, order % b, ok.reshape(-1)[order])
 
 
 def _rigid_point_velocity(bodies, motion, dynamic, w, i, x):
@@ -462,7 +511,7 @@ def _angular(motion, dynamic, bodies):
 
 
 def normal_contacts(
-    bodies, motion, points, share, params: RigidParams, config: RigidConfig, grid, obstacles, t
+    bodies, motion, points, share, params: RigidParams, config: RigidConfig, grid, obstacles, t, pairs=None
 ):
     """The contacts' springs at one pose: a :class:`Contacts` and, per body and partner, the spring
     force and its torque about the body's centre of mass: ``(b, P, d)``, ``(b, P, w)`` for the
@@ -515,47 +564,22 @@ def normal_contacts(
     force_w = jnp.sum(f_w, axis=2)
     torque_w = jnp.sum(_cross(arms[:, None], f_w), axis=2)
     pn = pfn = force_p = torque_p = None
-    if b > 1:
-        # Only pairs whose bounding spheres (about the centres of mass, through the farthest
-        # surface point) come within a cell are tested: a body's work grows with its neighbours,
-        # not with every body in the stack.
-        valid = share > 0
-        reach = jnp.sqrt(jnp.max(jnp.where(valid, jnp.sum(arms * arms, -1), 0.0), axis=1))
-        centre = jnp.where(dynamic[:, None], motion.centre, jnp.mean(points, axis=1))
-        reach = jnp.where(
-            dynamic, reach, jnp.sqrt(jnp.max(jnp.sum((points - centre[:, None]) ** 2, -1), axis=1))
-        )
-        gap = jnp.sqrt(jnp.sum((centre[:, None] - centre[None]) ** 2, -1)) - reach[:, None] - reach[None]
-        slack = 2.0 * jnp.max(jnp.min(bodies.spacing, axis=1) * bodies.frame.scale)
-        ok = (
-            bodies.active[:, None]
-            & bodies.active[None]
-            & ~jnp.eye(b, dtype=bool)
-            & (dynamic[:, None] | dynamic[None])
-            & (gap < slack)
-        )
-        m = min(b * (b - 1), config.pairs if config.pairs else b * (b - 1))
-        order = jnp.argsort(jnp.where(ok, gap, jnp.inf).reshape(-1))[:m]
-        pick_i, pick_j = order // b, order % b
-        picked = ok.reshape(-1)[order]
+    if pairs is not None:
 
-        def pair(i, j):
+        def pair(i, j, live):
             x = points[i]
             frame_j = jax.tree.map(lambda f: f[j], bodies.frame)
             dist, nrm = _partner_distance(bodies.phi[j], bodies.spacing[j], bodies.origin[j], frame_j, x)
             m_eff = 1.0 / (inv_m[i] + inv_m[j] + 1e-30)
-            live = bodies.active[i] & bodies.active[j] & (i != j) & (dynamic[i] | dynamic[j])
             # each pair is probed both ways, so each way carries half
             fn = 0.5 * spring(-dist, share[i], m_eff)
             return nrm, jnp.where(live, fn, 0.0)
 
-        pn_m, pfn_m = jax.vmap(pair)(pick_i, pick_j)
-        pfn_m = jnp.where(picked[:, None], pfn_m, 0.0)
-        pn = jnp.zeros((b, b, k, d), dtype).at[pick_i, pick_j].set(pn_m)
-        pfn = jnp.zeros((b, b, k), dtype).at[pick_i, pick_j].set(pfn_m)
-        f_p = pfn[..., None] * pn  # on i (first axis), at i's points, from j
-        force_p = jnp.sum(f_p, axis=2)
-        torque_p = jnp.sum(_cross(arms[:, None], f_p), axis=2)
+        pn, pfn = jax.vmap(pair)(pairs.i, pairs.j, pairs.live)
+        f_p = pfn[..., None] * pn  # (M, k, d): on i, at i's points, from j
+        force_p = jnp.sum(f_p, axis=1)
+        torque_p = jnp.sum(_cross(arms[pairs.i], f_p), axis=1)
+        force_p = (force_p, pairs.i, pairs.j)
     contacts = Contacts(wn, wfn, wv, pn, pfn)
     return contacts, (force_w, torque_w, force_p, torque_p)
 
@@ -568,9 +592,11 @@ def contact_totals(parts, centres):
     force = jnp.sum(force_w, axis=1)
     torque = jnp.sum(torque_w, axis=1)
     if force_p is not None:
-        force = force + jnp.sum(force_p, axis=1) - jnp.sum(force_p, axis=0)
-        shift = centres[:, None] - centres[None, :]  # c_i - c_j
-        torque = torque + jnp.sum(torque_p, axis=1) - jnp.sum(torque_p + _cross(shift, force_p), axis=0)
+        fp, pi, pj = force_p
+        b = force.shape[0]
+        force = force + jax.ops.segment_sum(fp, pi, b) - jax.ops.segment_sum(fp, pj, b)
+        moved = torque_p + _cross(centres[pi] - centres[pj], fp)
+        torque = torque + jax.ops.segment_sum(torque_p, pi, b) - jax.ops.segment_sum(moved, pj, b)
     return force, torque
 
 
@@ -597,8 +623,8 @@ def contact_damping(before, after, params: RigidParams, h):
     fw, tw = one(before[0], before[1], after[0], after[1])
     if after[2] is None:
         return fw, tw, None, None
-    fp, tp = one(before[2], before[3], after[2], after[3])
-    return fw, tw, fp, tp
+    fp, tp = one(before[2][0], before[3], after[2][0], after[3])
+    return fw, tw, (fp, after[2][1], after[2][2]), tp
 
 
 def _point_jacobian(arms):
@@ -618,7 +644,7 @@ def _point_jacobian(arms):
     return jnp.concatenate([eye, s], -1)
 
 
-def friction_forces(bodies, motion, points, share, contacts: Contacts, params: RigidParams, step):
+def friction_forces(bodies, motion, points, share, contacts: Contacts, params: RigidParams, step, pairs=None):
     """Coulomb friction of ``contacts`` for a kick of ``step`` (time), at the velocities ``motion``
     carries *after* the kick's other forces: force ``(b, d)`` and torque ``(b, w)`` on each body.
 
@@ -635,29 +661,36 @@ def friction_forces(bodies, motion, points, share, contacts: Contacts, params: R
     w = _angular(motion, dynamic, bodies)
     mu, eps = params.friction, params.slip_speed
     v_pts = jax.vmap(lambda i: _rigid_point_velocity(bodies, motion, dynamic, w, i, points[i]))(jnp.arange(b))
-    normals = [contacts.world_normal]
-    fns = [contacts.world_fn]
-    partner_v = [contacts.world_velocity]
-    if contacts.pair_fn is not None:
-        v_j = jax.vmap(
-            lambda i: jax.vmap(lambda j: _rigid_point_velocity(bodies, motion, dynamic, w, j, points[i]))(
-                jnp.arange(b)
-            )
-        )(jnp.arange(b))
-        normals.append(contacts.pair_normal)
-        fns.append(contacts.pair_fn)
-        partner_v.append(v_j)
-    normal = jnp.concatenate(normals, 1)  # (b, P, k, d)
-    fn = jnp.concatenate(fns, 1)
-    v_partner = jnp.concatenate(partner_v, 1)
-    proj = jnp.eye(d, dtype=dtype) - normal[..., :, None] * normal[..., None, :]  # (b, P, k, d, d)
-    cond = mu * fn / eps  # (b, P, k): the sticking conductance
-    arms = points - motion.centre[:, None]
+    eye = jnp.eye(d, dtype=dtype)
+
+    def projector(normal):
+        return eye - normal[..., :, None] * normal[..., None, :]
+
+    # the world's partners: (b, P, k)
+    proj_w = projector(contacts.world_normal)
+    cond_w = mu * contacts.world_fn / eps
+    load = jnp.sum(cond_w, axis=(1, 2))
+    has_pairs = contacts.pair_fn is not None and pairs is not None
+    if has_pairs:
+        # the pairs' partners: (M, k), at the probed body's points; j's velocity there
+        proj_p = projector(contacts.pair_normal)
+        cond_p = mu * contacts.pair_fn / eps
+        v_j = jax.vmap(lambda i, j: _rigid_point_velocity(bodies, motion, dynamic, w, j, points[i]))(
+            pairs.i, pairs.j
+        )
+        load = load + jax.ops.segment_sum(jnp.sum(cond_p, axis=1), pairs.i, b)
     # Bound the stiff part at STIFF_RATIO times a body's own inertia, so that the solve stays
     # well conditioned in float32 (the creep below the friction angle stays far under eps).
     inv_m = jnp.where(dynamic, 1.0 / jnp.where(dynamic, motion.mass, 1.0), 0.0)
-    load = step * jnp.sum(cond, axis=(1, 2)) * inv_m
-    cond = cond * jnp.minimum(1.0, STIFF_RATIO / jnp.maximum(load, 1e-30))[:, None, None]
+    cap_scale = jnp.minimum(1.0, STIFF_RATIO / jnp.maximum(step * load * inv_m, 1e-30))
+    cond_w = cond_w * cap_scale[:, None, None]
+    cp = jnp.einsum("bpk,bpkij->bkij", cond_w, proj_w)
+    cpv = jnp.einsum("bpk,bpkij,bpkj->bki", cond_w, proj_w, contacts.world_velocity)
+    if has_pairs:
+        cond_p = cond_p * cap_scale[pairs.i][:, None]
+        cp = cp + jax.ops.segment_sum(cond_p[..., None, None] * proj_p, pairs.i, b)
+        cpv = cpv + jax.ops.segment_sum(jnp.einsum("mk,mkij,mkj->mki", cond_p, proj_p, v_j), pairs.i, b)
+    arms = points - motion.centre[:, None]
     jac = _point_jacobian(arms)  # (b, k, d, n)
     mass = jnp.where(dynamic, motion.mass, 1.0)
     if d == 2:
@@ -667,11 +700,8 @@ def friction_forces(bodies, motion, points, share, contacts: Contacts, params: R
         inertia = jnp.einsum("bij,bjk,blk->bil", r, motion.inertia_body, r)
     n = d + nw
     big_m = jnp.zeros((b, n, n), dtype)
-    big_m = big_m.at[:, :d, :d].set(mass[:, None, None] * jnp.eye(d, dtype=dtype))
+    big_m = big_m.at[:, :d, :d].set(mass[:, None, None] * eye)
     big_m = big_m.at[:, d:, d:].set(jnp.where(dynamic[:, None, None], inertia, jnp.eye(nw, dtype=dtype)))
-    # sum over partners first: sum_p c P (per point), then J^T (.) J
-    cp = jnp.einsum("bpk,bpkij->bkij", cond, proj)
-    cpv = jnp.einsum("bpk,bpkij,bpkj->bki", cond, proj, v_partner)
     a_mat = big_m + step * jnp.einsum("bkin,bkij,bkjm->bnm", jac, cp, jac)
     u_pred = jnp.concatenate([motion.velocity, w], -1)
     rhs = jnp.einsum("bnm,bm->bn", big_m, u_pred) + step * jnp.einsum("bkin,bki->bn", jac, cpv)
@@ -679,21 +709,30 @@ def friction_forces(bodies, motion, points, share, contacts: Contacts, params: R
     # each point's force at the sticking solution, cut back to Coulomb's cone |f_t| <= mu f_n
     v_end = jnp.einsum("bkin,bn->bki", jac, u_stick)
     v_end = jnp.where(dynamic[:, None, None], v_end, v_pts)
-    vt_end = jnp.einsum("bpkij,bpkj->bpki", proj, v_end[:, None] - v_partner)
-    f = -cond[..., None] * vt_end
-    size = jnp.sqrt(jnp.sum(f * f, -1) + 1e-30)
-    cap = mu * fn
-    f = f * jnp.minimum(1.0, cap / size)[..., None]
-    f = jnp.where(dynamic[:, None, None, None], f, 0.0)  # (b, P, k, d) on i at its points
-    force = jnp.sum(f, axis=(1, 2))
-    torque = jnp.sum(_cross(arms[:, None], f), axis=(1, 2))
-    if contacts.pair_fn is not None:
-        # the reaction on each partner j of i's friction at i's points in j
-        nwall = contacts.world_fn.shape[1]
-        f_p = f[:, nwall:]
-        force = force - jnp.sum(f_p, axis=(0, 2))
-        arm_j = points[:, None] - motion.centre[None, :, None]
-        torque = torque - jnp.sum(_cross(arm_j, f_p), axis=(0, 2))
+
+    def cone(f, fn):
+        size = jnp.sqrt(jnp.sum(f * f, -1) + 1e-30)
+        return f * jnp.minimum(1.0, mu * fn / size)[..., None]
+
+    vt_w = jnp.einsum("bpkij,bpkj->bpki", proj_w, v_end[:, None] - contacts.world_velocity)
+    f_w = cone(-cond_w[..., None] * vt_w, contacts.world_fn)
+    f_w = jnp.where(dynamic[:, None, None, None], f_w, 0.0)  # (b, P, k, d) on i at its points
+    force = jnp.sum(f_w, axis=(1, 2))
+    torque = jnp.sum(_cross(arms[:, None], f_w), axis=(1, 2))
+    if has_pairs:
+        vt_p = jnp.einsum("mkij,mkj->mki", proj_p, v_end[pairs.i] - v_j)
+        f_p = cone(-cond_p[..., None] * vt_p, contacts.pair_fn)
+        f_p = jnp.where(dynamic[pairs.i][:, None, None], f_p, 0.0)  # (M, k, d) on i, from j
+        x = points[pairs.i]
+        force = force + jax.ops.segment_sum(jnp.sum(f_p, 1), pairs.i, b)
+        torque = torque + jax.ops.segment_sum(
+            jnp.sum(_cross(x - motion.centre[pairs.i][:, None], f_p), 1), pairs.i, b
+        )
+        # the reaction on each partner j
+        force = force - jax.ops.segment_sum(jnp.sum(f_p, 1), pairs.j, b)
+        torque = torque - jax.ops.segment_sum(
+            jnp.sum(_cross(x - motion.centre[pairs.j][:, None], f_p), 1), pairs.j, b
+        )
     return force, torque
 
 
@@ -748,15 +787,21 @@ def advance(
         ff, ft = fluid_force(bodies, motion, fluid)
         external = external + ff
         ext_torque = ext_torque + ft
-    n = config.substeps
-    h = dt / n
+    # As many substeps as resolve the contacts (ACCURATE_PER_TIMECONST per tau), at most
+    # config.substeps; the others are skipped (a cond), so a short fluid step costs less.
+    n_max = config.substeps
+    n = jnp.clip(jnp.ceil(ACCURATE_PER_TIMECONST * dt / params.timeconst), 1, n_max)
+    n = jax.lax.stop_gradient(n).astype(jnp.int32)
+    h = dt / n.astype(dtype)
     # The surface samples in the body's own coordinates: they move with it between substeps.
     pts_world, share, _ = surface_samples(bodies, config.contact_points)
     pts_local = bodies.frame.to_local(pts_world)
 
+    pairs = choose_pairs(bodies, motion, pts_world, share, config, dt)
+
     def springs(m_state, b):
         pts = b.frame.to_world(pts_local)
-        contacts, parts = normal_contacts(b, m_state, pts, share, params, config, grid, obstacles, t)
+        contacts, parts = normal_contacts(b, m_state, pts, share, params, config, grid, obstacles, t, pairs)
         return pts, contacts, parts
 
     def kick(m_state, parts, damping, step):
@@ -768,7 +813,7 @@ def advance(
     def rub(m_state, b, pts, contacts):
         """Friction over the whole substep, at the velocities the kicks gave (implicit: it can
         stop a sliding point within the substep, never throw it back)."""
-        ff, tf = friction_forces(b, m_state, pts, share, contacts, params, h)
+        ff, tf = friction_forces(b, m_state, pts, share, contacts, params, h, pairs)
         return push(m_state, ff, tf, h)
 
     def push(m_state, f, tq, step):
@@ -806,7 +851,11 @@ def advance(
     pts0, contacts0, parts0 = springs(motion, bodies)
     zero_damping = jax.tree.map(jnp.zeros_like, parts0)
     carry = (motion, bodies, pts0, contacts0, parts0, zero_damping)
-    (motion, bodies, *_), _ = jax.lax.scan(substep, carry, None, length=n)
+
+    def maybe(carry, i):
+        return jax.lax.cond(i < n, lambda c: substep(c, None)[0], lambda c: c, carry), None
+
+    (motion, bodies, *_), _ = jax.lax.scan(maybe, carry, jnp.arange(n_max, dtype=jnp.int32))
     bodies = place(bodies, motion, dynamic)
     return bodies
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from . import laws, levelset, _world as world
+from . import laws, levelset, rigid, _world as world
 from ._errors import SceneError
 from ._phenomena import sediment as sediment_law
 
@@ -84,18 +84,14 @@ def speed_bound(
     return s
 
 
-# Rigid substeps per contact time constant: velocity Verlet on a critically damped penalty
-# contact is accurate (and far from its stability limit, 2 / omega) at tau / 4 per substep.
-RIGID_SUBSTEPS_PER_TIMECONST = 4
-
-
 def rigid_dt(config: world.Config, params: world.Params | None) -> float:
     """The longest fluid step (s) at which the rigid substeps resolve the contacts: ``substeps *
-    timeconst / 4`` (:mod:`jaxerode.rigid`); infinite without ``Config.rigid``."""
+    timeconst / 4`` (:data:`jaxerode.rigid.STABLE_PER_TIMECONST`); infinite without
+    ``Config.rigid``."""
     if config.rigid is None or params is None or params.rigid is None:
         return math.inf
     tau = float(params.rigid.timeconst)
-    return config.rigid.substeps * tau / RIGID_SUBSTEPS_PER_TIMECONST
+    return config.rigid.substeps * tau / rigid.STABLE_PER_TIMECONST
 
 
 def _phenomena(config: world.Config) -> bool:
@@ -275,7 +271,7 @@ def check_fixed_dt(
     bound = rigid_dt(config, params)
     if dt > bound * (1 + 1e-9):
         fail(
-            f"the contacts need dt <= rigid.substeps * rigid.timeconst / {RIGID_SUBSTEPS_PER_TIMECONST} "
+            f"the contacts need dt <= rigid.substeps * rigid.timeconst / {rigid.STABLE_PER_TIMECONST} "
             f"= {bound:.4g}; lower time.dt, or raise rigid.substeps or rigid.timeconst",
         )
     settings = config.bodies

@@ -347,21 +347,14 @@ def test_the_friction_constant_is_fitted_from_a_run_pose(slide, tmp_path):
 
 
 def test_figure_2_the_block_splits_into_two_halves_that_fall_and_turn(tmp_path):
-    """The pillars example at half its resolution, with more acid: the block is cut through,
-    splits into exactly two bodies, and each falls off its pillar and turns its own way."""
+    """The pillars example as it ships (2D): the block is cut through, splits into exactly two
+    bodies, and each falls off its pillar and turns its own way."""
     from jaxerode import simulate
     from jaxerode.scene import parse_scene
 
     path = "examples/pillars/scene.toml"
     with open(path, "rb") as f:
         raw = tomllib.load(f)
-    raw["grid"]["shape"] = [32, 24]
-    for b in raw["bodies"]:
-        b["cells"] = [max(4, c // 2) for c in b["cells"]]
-        b["spacing"] = 2 * b["spacing"]
-    raw["bodies"][0]["acid"]["A"] = 1.5
-    raw["fields"][0]["sources"][0]["rate"] = 150.0
-    raw["time"]["frames"] = 13
     raw["output"]["video"] = False
     scene = parse_scene(raw, path, base_dir="examples/pillars")
     summary = simulate.run(scene, tmp_path, progress=False)
@@ -371,7 +364,7 @@ def test_figure_2_the_block_splits_into_two_halves_that_fall_and_turn(tmp_path):
     m0, m1 = (p["mass"] for p in split["pieces"])
     assert abs(m0 - m1) < 0.05 * m0  # the notch is in the middle
     assert [b["name"] for b in summary["bodies"]][-1] == "block.1"
-    last = np.load(tmp_path / "frames" / "frame_00013.npz")
+    last = np.load(tmp_path / "frames" / "frame_00030.npz")
     pillar_top = 0.2
     turns = []
     for name in ("block", "block.1"):
@@ -381,7 +374,7 @@ def test_figure_2_the_block_splits_into_two_halves_that_fall_and_turn(tmp_path):
     assert min(abs(a) for a in turns) > 0.5 and turns[0] * turns[1] < 0  # each turned, its own way
     # the pillars stayed
     assert np.allclose(last["bodies/left_pillar/translation"], [0.27, 0.1])
-    assert (tmp_path / "contours" / "frame_00013.svg").read_text().count("M") >= 4
+    assert (tmp_path / "contours" / "frame_00030.svg").read_text().count("M") >= 4
 
 
 TWO_PIECES = """
