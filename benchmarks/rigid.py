@@ -11,10 +11,11 @@ Cases:
   substeps of contacts, friction and integration) of 1, 8 and 64 dynamic balls (key ``bodies``)
   on body grids of ``--body-cells`` (64^3) cells, packed in a box so that each touches the floor
   and its neighbours: ``ms_per_step``, ``peak_rss_mb``.
-* ``rigid_share``: a coupled step (``jaxerode.step``) of 8 dynamic balls (32^3 body cells) resting
-  in a 64 x 32 x 64 fluid, against the same step with the balls kinematic (no rigid stage):
-  ``rigid_share = 1 - kinematic / dynamic``. Target under 0.10 (the paper's solids took 5-10% of
-  its run).
+* ``rigid_share``: a coupled step (``jaxerode.step``) of 8 dynamic balls (32^3 body cells) in a
+  64 x 32 x 64 fluid, and its rigid stage alone (``jaxerode.rigid.advance`` on the same bodies):
+  ``rigid_share = stage / step``. Target under 0.10 (the paper's solids took 5-10% of its run).
+  ``ms_per_step_kinematic`` is the same step with the balls kinematic and at rest, which also
+  spares the pressure solve the flow that moving bodies make.
 * ``split``: the host's split (``jaxerode._topology.split_bodies``: labels, the pieces' level sets,
   their masses) of a dumbbell cut through on a 160 x 80 x 160 body grid (the paper's sand-castle
   size) into two pieces: ``wall_s``. Target under 0.5 s.
@@ -139,14 +140,26 @@ def child(case: str, repeats: int, args) -> dict:
                 box["s"] = jax.block_until_ready(step(box["s"], params))
 
             times[kind] = timed(run, repeats)
+            if kind == "dynamic":
+                stage = jax.jit(
+                    lambda b, params=params, config=config, grid=grid: R.advance(
+                        b, params.rigid, config.rigid, jnp.float32(1e-3), params.gravity, grid
+                    )
+                )
+                bodies = {"b": stack}
+
+                def run_stage(bodies=bodies, stage=stage):
+                    bodies["b"] = jax.block_until_ready(stage(bodies["b"]))
+
+                times["stage"] = timed(run_stage, repeats)
         med, lo, hi = times["dynamic"]
-        share = 1.0 - times["kinematic"][0] / med
         out.update(
             bodies=n,
             body_cells=[cells] * 3,
             fluid=[64, 32, 64],
+            ms_rigid_stage=round(times["stage"][0], 3),
             ms_per_step_kinematic=round(times["kinematic"][0], 3),
-            rigid_share=round(share, 4),
+            rigid_share=round(times["stage"][0] / med, 4),
         )
     elif case == "split":
         from jaxerode import _topology
