@@ -304,7 +304,7 @@ def acting(config, params):
     if config.acid is not None and params.acid is not None:
         out = out | (params.acid.A > 0)
     if config.sediment is not None:
-        out = out | jnp.isin(jnp.arange(cap), jnp.asarray(config.sediment.ground, jnp.int32))
+        out = out | jnp.asarray(np.isin(np.arange(cap), config.sediment.ground))
     if config.laws:
         out = jnp.ones((cap,), bool)
     return out
