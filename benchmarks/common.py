@@ -141,3 +141,33 @@ def spread(times: list, prefix: str = "") -> dict:
         f"{prefix}ms_per_step_min": round(min(times), 3),
         f"{prefix}ms_per_step_max": round(max(times), 3),
     }
+
+
+def timed(fn, repeats):
+    """``fn()`` once to compile and warm, then ``repeats`` times: the median, least and most
+    wall time (ms)."""
+    import statistics
+
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times), 1e3 * min(times), 1e3 * max(times)
+
+
+def timing_fields(med, lo, hi, repeats, load, t_start) -> dict:
+    """The keys every per-case line of a timing benchmark carries, float32 cases (see
+    ``levelset.py``, ``rigid.py``)."""
+    return {
+        "ms_per_step": round(med, 3),
+        "ms_per_step_min": round(lo, 3),
+        "ms_per_step_max": round(hi, 3),
+        "repeats": repeats,
+        "load_avg_1min_before": load,
+        "peak_rss_mb": peak_rss_mb(),
+        "wall_s": round(time.perf_counter() - t_start, 1),
+        "dtype": "float32",
+        "machine": machine(),
+    }

@@ -34,12 +34,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 import time
 
-from common import load_avg, log, machine, peak_rss_mb
+from common import load_avg, log, timed, timing_fields
 
 CASES = ("levelset_step", "reinit", "marching_cubes", "mass_properties")
 SHAPES = ((64, 64, 64), (128, 128, 128), (160, 80, 160))
@@ -75,16 +74,6 @@ def solid(shape):
     r = np.linalg.norm(x - c, axis=-1)
     bump = 2.0 * np.sin(0.21 * x[..., 0]) * np.cos(0.17 * x[..., 1] + 0.3) * np.sin(0.13 * x[..., 2] + 1.0)
     return (r - 0.35 * min(shape) + bump).astype(np.float32)
-
-
-def timed(fn, repeats):
-    fn()  # compile / warm
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times), 1e3 * min(times), 1e3 * max(times)
 
 
 def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
@@ -151,20 +140,7 @@ def child(case: str, shape: tuple[int, ...], repeats: int) -> dict:
         out.update(volume=float(run.p.volume[0]))
     else:
         raise SystemExit(f"unknown case {case!r}; cases: {', '.join(CASES)}")
-    result = {
-        "case": case,
-        "shape": list(shape),
-        "ms_per_step": round(med, 3),
-        "ms_per_step_min": round(lo, 3),
-        "ms_per_step_max": round(hi, 3),
-        "repeats": repeats,
-        "load_avg_1min_before": load,
-        **out,
-        "peak_rss_mb": peak_rss_mb(),
-        "wall_s": round(time.perf_counter() - t_start, 1),
-        "dtype": "float32",
-        "machine": machine(),
-    }
+    result = {"case": case, "shape": list(shape), **out, **timing_fields(med, lo, hi, repeats, load, t_start)}
     target = TARGETS.get((case, tuple(shape)))
     if target is not None:
         result.update(target_ms=target, meets_target=med < target)

@@ -32,26 +32,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import subprocess
 import sys
 import time
 
-from common import load_avg, log, machine, peak_rss_mb
+from common import load_avg, log, timed, timing_fields
 
 CASES = ("step", "rigid_share", "split")
 TAG = "@@rigid-bench "
 TARGETS = {"rigid_share": ("rigid_share", 0.10), "split": ("split_s", 0.5)}
-
-
-def timed(fn, repeats):
-    fn()  # compile / warm
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times), 1e3 * min(times), 1e3 * max(times)
 
 
 def ball(cells: int, radius_cells: float):
@@ -200,18 +189,7 @@ def child(case: str, repeats: int, args) -> dict:
         out.update(body_cells=list(shape), pieces=len(run.result[2][0].pieces), split_s=round(med / 1e3, 3))
     else:
         raise SystemExit(f"unknown case {case!r}; cases: {', '.join(CASES)}")
-    result = {
-        **out,
-        "ms_per_step": round(med, 3),
-        "ms_per_step_min": round(lo, 3),
-        "ms_per_step_max": round(hi, 3),
-        "repeats": repeats,
-        "load_avg_1min_before": load,
-        "peak_rss_mb": peak_rss_mb(),
-        "wall_s": round(time.perf_counter() - t_start, 1),
-        "dtype": "float32",
-        "machine": machine(),
-    }
+    result = {**out, **timing_fields(med, lo, hi, repeats, load, t_start)}
     if case in TARGETS:
         key, target = TARGETS[case]
         result.update(target=target, meets_target=result[key] < target)
