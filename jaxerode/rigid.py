@@ -25,13 +25,14 @@ normalised every substep, so the frame's rotation matrix stays orthonormal.
 **Contacts** are soft (penalty) contacts through the signed-distance fields, the usual choice where
 gradients must flow (MuJoCo's MJX does the same): ``contact_points`` points on each body's surface
 (cells next to its surface, projected onto it) are tested in the other bodies' level sets, the
-domain's walls and the obstacles. At depth ``delta`` with normal velocity ``v_n`` a point carries
-the normal force ``a (kappa delta - c v_n)`` (``a`` its share of the surface), with ``kappa = m /
-(tau^2 A)`` and ``c = 2 zeta m / (tau A)`` for the body's mass ``m`` (the reduced mass of a pair)
-and reference area ``A = V^((d-1)/d)``: a body resting on a face settles about ``g tau^2`` into it,
-with damping ratio ``zeta``. Friction is Coulomb's, regularised below the slip speed ``eps``:
-``f_t = -mu f_n v_t / sqrt(|v_t|^2 + eps^2)``, its stiff part taken implicitly, so that a small
-``eps`` holds a block on a slope without a tiny step.
+domain's walls and the obstacles. Each partner's contact is one spring of stiffness ``m / tau^2``
+(``m`` the body's mass, the reduced mass of two dynamic bodies; ``tau`` the time constant) on the
+mean depth of its points, weighted by their depth and shared out by the same weights, so that a
+resting body sinks about ``g tau^2`` into its support whatever its shape; its damper (ratio
+``zeta``) acts on the rate of change of the spring's force and torque, which damps a landing or
+a rocking body and leaves a rolling one alone. Friction is Coulomb's: each dynamic body solves
+implicitly for the velocity that sticking (below the slip speed ``eps``) would give its contact
+points, and each point's friction is then cut back to ``mu f_n`` (:func:`friction_forces`).
 
 Units: SI-like and consistent with the fluid (length, time, mass); forces mass length / time^2.
 """
@@ -381,8 +382,8 @@ class Fluid(eqx.Module):
 
 
 def fluid_force(bodies: solid.Bodies, motion: Motion, fluid: Fluid):
-    """Force ``(b, d)`` and torque ``(b, w)`` about the centre of mass of the fluid's pressure and
-    viscous stress on each body's surface, and buoyancy is not included (see :func:`advance`).
+    """Force ``(b, d)`` and torque ``(b, w)`` about the centre of mass of the fluid's dynamic
+    pressure and viscous stress on each body's surface (buoyancy is added by :func:`advance`).
 
     At each body cell near the surface: the surface point ``x_s`` and normal ``n``, the pressure
     and velocity one fluid cell outside it (``x_s + l n``), the traction ``-p n + rho nu (u -
@@ -753,8 +754,8 @@ def advance(
 ) -> solid.Bodies:
     """Move the bodies over ``dt`` (time): kinematic ones along their velocities, dynamic ones under
     gravity (``gravity``, length/time^2), buoyancy and the fluid's force (with ``fluid``) and the
-    contacts with each other, the walls of ``grid`` and ``obstacles``, in ``config.substeps``
-    semi-implicit substeps. Static bodies stay where they are. Pure and differentiable."""
+    contacts with each other, the walls of ``grid`` and ``obstacles``, in up to ``config.substeps``
+    velocity-Verlet substeps. Static bodies stay where they are. Pure and differentiable."""
     d = bodies.ndim
     dtype = bodies.phi.dtype
     dynamic = bodies.active & (bodies.kind == DYNAMIC)
