@@ -248,9 +248,10 @@ def surface_samples(bodies: solid.Bodies, count: int):
     ``(b, count)``, ``(b,)``.
 
     The points are cells within a cell of the surface (``|phi| < h``), projected onto it along the
-    level set's normal; which of those cells are taken is a fixed pseudo-random choice, the same
-    every step for a shape that does not change. The surface area is the smoothed delta function's
-    integral ``sum delta(phi) |grad phi| dV``.
+    level set's normal (central differences at the chosen cells only); which of those cells are
+    taken is a fixed pseudo-random choice, the same every step for a shape that does not change.
+    The surface area is the smoothed delta function's integral ``sum delta(phi) dV`` (``phi`` a
+    distance near the surface, as reinitialisation keeps it).
     """
     d = bodies.ndim
     dtype = bodies.phi.dtype
@@ -260,9 +261,7 @@ def surface_samples(bodies: solid.Bodies, count: int):
     h = jnp.min(bodies.spacing, axis=1)  # (b,) local
     pri = _priority(shape, dtype)
 
-    def one(phi, hh, spacing):
-        g = jnp.stack([jnp.gradient(phi, axis=a) / spacing[a] for a in range(d)], -1)
-        norm = jnp.sqrt(jnp.sum(g * g, -1) + 1e-30)
+    def one(phi, hh, spacing, origin):
         near = jnp.abs(phi) < hh
         score = jnp.where(near.reshape(-1), pri, -1.0)
         top, idx = jax.lax.top_k(score, count)
@@ -270,15 +269,21 @@ def surface_samples(bodies: solid.Bodies, count: int):
         w = 1.5 * hh
         x = jnp.clip(phi / w, -1.0, 1.0)
         delta = jnp.where(jnp.abs(phi) < w, 0.5 * (1.0 + jnp.cos(math.pi * x)) / w, 0.0)
-        area = jnp.sum(delta * norm) * jnp.prod(spacing)
-        n_local = (g / norm[..., None]).reshape(cells, d)[idx]
-        phi_sel = phi.reshape(-1)[idx]
-        return idx, n_local, phi_sel, valid, area
+        area = jnp.sum(delta) * jnp.prod(spacing)
+        ijk = jnp.unravel_index(idx, shape)
+        grad = []
+        for a in range(d):
+            up = [c if b != a else jnp.minimum(c + 1, shape[a] - 1) for b, c in enumerate(ijk)]
+            dn = [c if b != a else jnp.maximum(c - 1, 0) for b, c in enumerate(ijk)]
+            span = (up[a] - dn[a]).astype(dtype) * spacing[a]
+            grad.append((phi[tuple(up)] - phi[tuple(dn)]) / jnp.maximum(span, 1e-30))
+        g = jnp.stack(grad, -1)
+        n_local = g / jnp.sqrt(jnp.sum(g * g, -1, keepdims=True) + 1e-30)
+        centre = jnp.stack([origin[a] + (ijk[a].astype(dtype) + 0.5) * spacing[a] for a in range(d)], -1)
+        local = centre - phi.reshape(-1)[idx][:, None] * n_local  # onto the surface
+        return local, valid, area
 
-    idx, n_local, phi_sel, valid, area_local = jax.vmap(one)(bodies.phi, h, bodies.spacing)
-    local = bodies.local_points().reshape(bodies.capacity, cells, d)
-    local = jnp.take_along_axis(local, idx[..., None], axis=1)
-    local = local - phi_sel[..., None] * n_local  # onto the surface (local lengths)
+    local, valid, area_local = jax.vmap(one)(bodies.phi, h, bodies.spacing, bodies.origin)
     world = bodies.frame.to_world(local)
     s = bodies.frame.scale
     area = area_local * s ** (d - 1)
