@@ -267,22 +267,10 @@ def _place_pieces(state, parent: int, slots, phis):
     bodies = state.bodies
     dtype = bodies.phi.dtype
 
-    def copy(field, dst):
-        return field.at[dst].set(field[parent])
-
-    for k, (slot, p) in enumerate(zip(slots, phis)):
+    for slot, p in zip(slots, phis):
         if slot != parent:
-            bodies = solid.Bodies(
-                phi=bodies.phi,
-                density=copy(bodies.density, slot),
-                spacing=copy(bodies.spacing, slot),
-                origin=copy(bodies.origin, slot),
-                frame=jax.tree.map(lambda f: copy(f, slot), bodies.frame),
-                velocity=copy(bodies.velocity, slot),
-                angular_velocity=copy(bodies.angular_velocity, slot),
-                active=bodies.active.at[slot].set(True),
-                kind=copy(bodies.kind, slot),
-            )
+            # every per-slot field copied from the parent (frame, velocities, density, kind, ...)
+            bodies = jax.tree.map(lambda f, slot=slot: f.at[slot].set(f[parent]), bodies)
         bodies = eqx.tree_at(lambda b: b.phi, bodies, bodies.phi.at[slot].set(jnp.asarray(p, dtype)))
     return eqx.tree_at(lambda s: s.bodies, state, bodies)
 

@@ -55,7 +55,7 @@ from ._grid import Grid
 from ._grid import sample as grid_sample
 from ._settings import Constant, check, setting
 
-KINDS = ("kinematic", "static", "dynamic")
+KINDS = solid.KIND_NAMES
 # Substeps per contact time constant. A fluid step may be at most STABLE_PER_TIMECONST rigid
 # substeps per tau long (velocity Verlet on a critically damped contact is stable and damps a
 # landing at tau / 4); within config.substeps a step takes up to ACCURATE_PER_TIMECONST per tau,
@@ -86,9 +86,6 @@ class RigidConfig:
             explicitly (the last step's pressure and velocity). Stable only for bodies much
             heavier than the fluid they displace: explicit coupling is unstable where the
             added mass is near the body's own (a plate pushed face-on, a light body).
-        coupling: ``"one-way"`` (the paper's falling pieces): the bodies' velocity is the fluid's
-            boundary condition (equation 6), the fluid acts on them only through buoyancy and,
-            with ``fluid_forces``, the explicit force. The only choice so far.
     """
 
     substeps: int = setting(8, low=1, high=10_000)
@@ -97,7 +94,6 @@ class RigidConfig:
     walls: bool = setting(True)
     buoyancy: bool = setting(True)
     fluid_forces: bool = setting(False)
-    coupling: str = setting("one-way", choices=("one-way",))
 
     def __post_init__(self):
         check(self)
@@ -864,13 +860,6 @@ def advance(
     (motion, bodies, *_), _ = jax.lax.scan(maybe, carry, jnp.arange(n_max, dtype=jnp.int32))
     bodies = place(bodies, motion, dynamic)
     return bodies
-
-
-def kinetic_energy(bodies: solid.Bodies):
-    """``(b,)`` translational plus rotational kinetic energy (mass length^2 / time^2)."""
-    m = motion_of(bodies)
-    w = m.angular_velocity()
-    return 0.5 * m.mass * jnp.sum(m.velocity**2, -1) + 0.5 * jnp.sum(w * m.momentum, -1)
 
 
 def momenta(bodies: solid.Bodies):

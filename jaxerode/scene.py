@@ -1001,7 +1001,6 @@ RIGID = {
         "walls",
         "buoyancy",
         "fluid_forces",
-        "coupling",
     ),
     **constants_keys(rigid_mod.CONSTANTS),
 }
